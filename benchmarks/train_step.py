@@ -1,0 +1,222 @@
+"""Throughput of one full training step: forward in train mode, loss, backward, AdamW.
+
+    python benchmarks/train_step.py --batch 8 --height 240 --width 320 --json [--dtype bfloat16]
+
+Times the default (official-size) TDCNet's jitted ``train_lib`` step on synthetic data and
+prints the median img/s after warm-up, the compile time and the peak memory. When torch is
+installed and ``--official_repo`` points at a checkout or bare git mirror of the official
+TDCNet repository, the same step of the official PyTorch model (built at run time from that
+repository's ``models/*.py``; nothing of it is copied here) is timed in the same run, for a
+same-machine ratio. The last line printed is a JSON object with ``img_per_s``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO_ROOT))
+
+DEFAULT_OFFICIAL = "/work/.mirror/XianghuiFan+TDCNet/repo"
+OFFICIAL_FILES = ("model.py", "resnet.py", "swin_transformer.py")
+
+
+def synthetic_batch(b: int, h: int, w: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """A batch in the DESIGN.md contract: a slanted plane with a transparent box and holes."""
+    rng = np.random.default_rng(seed)
+    u = np.arange(w)[None, None, :] / w
+    v = np.arange(h)[None, :, None] / h
+    gt = (0.6 + 0.4 * u + 0.3 * v + rng.uniform(0, 0.2, (b, 1, 1))).astype(np.float32)
+    gt = np.broadcast_to(gt, (b, h, w)).copy()
+    mask = np.zeros((b, h, w), bool)
+    mask[:, h // 4: 3 * h // 4, w // 4: 3 * w // 4] = True
+    depth = np.where(mask | (rng.uniform(size=gt.shape) < 0.05), 0.0, gt).astype(np.float32)
+    dilated = mask.copy()
+    dilated[:, [h // 4, 3 * h // 4 - 1]] = False
+    dilated[:, :, [w // 4, 3 * w // 4 - 1]] = False
+    k = np.array([[w * 0.95, 0, w / 2], [0, h * 1.27, h / 2], [0, 0, 1]], np.float32)
+    return dict(rgb=rng.uniform(size=(b, h, w, 3)).astype(np.float32), depth=depth, depth_gt=gt,
+                mask=mask, loss_mask=mask, loss_mask_dilated=dilated,
+                intrinsics=np.tile(k, (b, 1, 1)), valid=np.ones(b, bool))
+
+
+def peak_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def bench_jax(args) -> dict:
+    import jax
+
+    from configs.default import get_config
+    from tdcnet_jax import schedules, sharding, train_lib
+    from tdcnet_jax.models import create_model
+
+    config = get_config()
+    config.model.dtype = args.dtype
+    model = create_model(config.model)
+    tx, lr_fn = schedules.create_optimizer(config.optim, steps_per_epoch=1000)
+    mesh = sharding.create_mesh()
+    sharding.check_batch_size(args.batch, mesh)
+    t0 = time.perf_counter()
+    state = train_lib.create_train_state(model, tx, jax.random.PRNGKey(0),
+                                         (args.height, args.width), lr_fn=lr_fn, mesh=mesh)
+    jax.block_until_ready(state)
+    init_s = time.perf_counter() - t0
+    n_params = sum(x.size for x in jax.tree.leaves(state.params))
+    step = train_lib.make_train_step(config.loss, mesh=mesh)
+    batch = sharding.host_to_global(synthetic_batch(args.batch, args.height, args.width), mesh)
+    beta = np.float32(config.loss.alpha)
+
+    t0 = time.perf_counter()
+    compiled = step.jitted.lower(state, batch, beta).compile()
+    compile_s = time.perf_counter() - t0
+    times, losses = [], []
+    for i in range(args.warmup + args.steps):
+        t0 = time.perf_counter()
+        state, out = compiled(state, batch, beta)
+        loss = float(out["loss"])  # waits for the step
+        if i >= args.warmup:
+            times.append(time.perf_counter() - t0)
+        losses.append(loss)
+    median = float(np.median(times))
+    result = dict(img_per_s=args.batch / median, step_s_median=median,
+                  step_s_all=[round(t, 4) for t in times], compile_s=compile_s, init_s=init_s,
+                  params=int(n_params), losses=[round(x, 5) for x in losses],
+                  peak_rss_mib=peak_rss_mib(), device=str(jax.devices()[0].device_kind),
+                  platform=jax.default_backend(), devices=jax.device_count())
+    stats = jax.devices()[0].memory_stats() or {}
+    if "peak_bytes_in_use" in stats:
+        result["peak_device_mib"] = stats["peak_bytes_in_use"] / 2**20
+    if args.profile:
+        with jax.profiler.trace(args.profile):
+            for _ in range(2):
+                state, out = compiled(state, batch, beta)
+            jax.block_until_ready(out)
+        result["profile_dir"] = args.profile
+    return result
+
+
+def _read_official(repo: str, name: str) -> str:
+    path = pathlib.Path(repo)
+    if (path / "models" / name).is_file():  # a work tree
+        return (path / "models" / name).read_text()
+    try:  # a bare mirror
+        return subprocess.run(["git", "-C", repo, "show", f"HEAD:models/{name}"], check=True,
+                              capture_output=True, text=True).stdout
+    except (subprocess.CalledProcessError, FileNotFoundError) as e:
+        raise SystemExit(f"--official_repo {repo}: cannot read models/{name} ({e})") from e
+
+
+def _torch_smooth_loss(torch, pred, gt, k, mask):
+    """The smooth loss of tdcnet_jax.losses (PROTOCOL.md 2b) written in torch, for timing."""
+    b, h, w = pred.shape
+    u = torch.arange(w, dtype=pred.dtype).view(1, 1, w)
+    v = torch.arange(h, dtype=pred.dtype).view(1, h, 1)
+
+    def normals(z):
+        fx, fy = k[:, 0, 0].view(b, 1, 1), k[:, 1, 1].view(b, 1, 1)
+        cx, cy = k[:, 0, 2].view(b, 1, 1), k[:, 1, 2].view(b, 1, 1)
+        p = torch.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], -1)
+        dx = torch.nn.functional.pad(p[:, :, 1:] - p[:, :, :-1], (0, 0, 0, 1))
+        dy = torch.nn.functional.pad(p[:, 1:] - p[:, :-1], (0, 0, 0, 0, 0, 1))
+        n = torch.cross(dx, dy, dim=-1)
+        return n / (n.norm(dim=-1, keepdim=True) + 1e-8)
+
+    with torch.no_grad():
+        n_gt = normals(gt)
+    cos = torch.nn.functional.cosine_similarity(normals(pred), n_gt, dim=-1, eps=1e-8)
+    return (1 - cos)[mask].mean()
+
+
+def bench_torch(args) -> dict:
+    import torch
+
+    torch.set_num_threads(os.cpu_count() or 1)
+    with tempfile.TemporaryDirectory() as tmp:
+        pkg = pathlib.Path(tmp) / "tdcnet_official_models"
+        pkg.mkdir()
+        (pkg / "__init__.py").write_text("")
+        for name in OFFICIAL_FILES:
+            (pkg / name).write_text(_read_official(args.official_repo, name))
+        sys.path.insert(0, tmp)
+        from tdcnet_official_models.model import TDCNet  # noqa: PLC0415
+
+        torch.manual_seed(0)
+        model = TDCNet(lambda_val=1, res=True).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)  # PyTorch defaults, as the official run
+    nb = synthetic_batch(args.batch, args.height, args.width)
+    rgb = torch.from_numpy(nb["rgb"]).permute(0, 3, 1, 2).contiguous()
+    depth, gt = torch.from_numpy(nb["depth"]), torch.from_numpy(nb["depth_gt"])
+    k = torch.from_numpy(nb["intrinsics"])
+    mask, dilated = torch.from_numpy(nb["loss_mask"]), torch.from_numpy(nb["loss_mask_dilated"])
+    times, losses = [], []
+    for i in range(args.torch_warmup + args.torch_steps):
+        t0 = time.perf_counter()
+        opt.zero_grad()
+        pred = model(rgb, depth).view(args.batch, args.height, args.width)
+        loss = ((pred - gt) ** 2)[mask].mean() + 0.1 * _torch_smooth_loss(torch, pred, gt, k,
+                                                                           dilated)
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+        if i >= args.torch_warmup:
+            times.append(time.perf_counter() - t0)
+    median = float(np.median(times))
+    return dict(torch_img_per_s=args.batch / median, torch_step_s_median=median,
+                torch_step_s_all=[round(t, 4) for t in times], torch_version=torch.__version__,
+                torch_threads=torch.get_num_threads(), torch_losses=[round(x, 5) for x in losses])
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--height", type=int, default=240)
+    p.add_argument("--width", type=int, default=320)
+    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    p.add_argument("--steps", type=int, default=5, help="timed steps after warm-up")
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--official_repo", default=DEFAULT_OFFICIAL,
+                   help="official TDCNet checkout or bare mirror; '' skips the torch timing")
+    p.add_argument("--torch_steps", type=int, default=4)
+    p.add_argument("--torch_warmup", type=int, default=1)
+    p.add_argument("--profile", default="", help="write a jax.profiler trace of 2 steps here")
+    p.add_argument("--json", action="store_true", help="end with one JSON line of all figures")
+    args = p.parse_args()
+
+    result = dict(batch=args.batch, height=args.height, width=args.width, dtype=args.dtype,
+                  host=platform.node(), cpus=os.cpu_count())
+    result.update(bench_jax(args))
+    print(f"jax  {result['device']} x{result['devices']} {args.dtype}: "
+          f"{result['img_per_s']:.3f} img/s (median step {result['step_s_median']:.3f} s), "
+          f"compile {result['compile_s']:.1f} s, init {result['init_s']:.1f} s, "
+          f"peak RSS {result['peak_rss_mib']:.0f} MiB", flush=True)
+    if args.official_repo:
+        try:
+            import torch  # noqa: F401, PLC0415
+        except ImportError:
+            print("torch not installed: official step not timed")
+        else:
+            result.update(bench_torch(args))
+            result["jax_over_torch"] = result["img_per_s"] / result["torch_img_per_s"]
+            print(f"torch official: {result['torch_img_per_s']:.3f} img/s "
+                  f"(median step {result['torch_step_s_median']:.3f} s, "
+                  f"{result['torch_threads']} threads); jax / torch = "
+                  f"{result['jax_over_torch']:.2f}", flush=True)
+    result["peak_rss_mib_process"] = peak_rss_mib()  # includes the torch run, if any
+    if args.json:
+        print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()

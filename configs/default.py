@@ -1,0 +1,86 @@
+"""The paper's training recipe; every experiment config starts from this one.
+
+Paper (shared/paper/tdcnet.tex, "Implementation Details"): 320x240 input, batch 16, AdamW with lr
+1e-3 (weight decay 0.01, PyTorch's default, which the official code ran), lr x0.1 at epochs 15 and
+30, 40 epochs, squared masked depth loss plus the surface-normal smooth loss with alpha 0.1 and the
+adaptive loss-ratio rule for beta.
+
+The official configs differ (spec/PROTOCOL.md section 3): L1 depth loss
+(``--config.loss.depth_loss=l1``), fixed beta 0.1 (``--config.loss.beta_mode=fixed``) and their
+own milestones and epochs. Each experiment config says which values to change.
+"""
+
+import ml_collections
+
+
+def get_config() -> ml_collections.ConfigDict:
+    config = ml_collections.ConfigDict()
+    config.seed = 0
+
+    # Model attributes (tdcnet_jax.models.TDCNet); the defaults are the official architecture.
+    config.model = ml_collections.ConfigDict(
+        dict(
+            embed_dim=24,
+            depths=(2, 2, 6, 2),
+            num_heads=(3, 6, 12, 24),
+            window_size=7,
+            decoder_features=128,
+            drop_path_rate=0.1,
+            mffm_variant="official",
+            dtype="float32",
+        )
+    )
+
+    config.data = ml_collections.ConfigDict()
+    config.data.image_size = (240, 320)  # (H, W) at which the model runs
+    config.data.depth_min = 0.0  # metres; raw and gt depth outside [min, max] become 0 (missing)
+    config.data.depth_max = 10.0
+    config.data.depth_norm = 1.0
+    # "name:split" entries, joined by "+"; a mixture samples every example of the union equally.
+    config.data.train = "transcg:train"
+    config.data.eval = "transcg:test"  # test sets evaluated at the end (comma separated)
+    config.data.val_fraction = 0.02  # held-out slice of the training split used for selection
+    config.data.data_dir = "~/tensorflow_datasets"  # TFDS folder (prepared ArrayRecords)
+    # Where the user's downloads live, per dataset (TFDS manual_dir).
+    config.data.manual_dir = ml_collections.ConfigDict(
+        dict(transcg="", cleargrasp="", omniverse_object="")
+    )
+    config.data.store_resized = True  # prepare at 320x240 instead of native resolution
+    config.data.use_aug = True  # flips + RGB jitter/noise on the training split
+    config.data.rgb_aug_prob = 0.8
+    config.data.use_depth_aug = False  # official depth augmentation (handle_depth)
+    config.data.rotation_deg = 0.0  # the paper's rotation augmentation; 0 = off (official)
+    config.data.intrinsics_rule = "geometric"  # or "official": K x (W/1280, H/720)
+    config.data.num_workers = 2  # grain worker processes (0 = read in the main process)
+    config.data.prefetch = 2  # batches read ahead and placed on the devices ahead
+    # Mixture weights of config.data.train's "+" entries, e.g. "0.5,0.5"; "" = proportional to
+    # their sizes (every sample of the union equally likely, as the official concatenation).
+    config.data.train_weights = ""
+    config.data.read_threads = 1  # threads per worker reading batches (grain ReadOptions)
+
+    config.loss = ml_collections.ConfigDict()
+    config.loss.depth_loss = "l2"  # "l2" (paper), "l1" (official configs), "huber"
+    config.loss.huber_k = 0.1
+    config.loss.alpha = 0.1  # smooth-loss weight before the loss-ratio rule lowers it
+    config.loss.beta_mode = "adaptive"  # "adaptive" (paper) or "fixed" (beta = alpha)
+    config.loss.ratio_threshold = 1.05
+    config.loss.reduced_factor = 0.1
+    config.loss.sticky = True  # once lowered, beta stays lowered
+
+    config.optim = ml_collections.ConfigDict()
+    config.optim.lr = 1e-3
+    config.optim.weight_decay = 0.01
+    config.optim.b1 = 0.9
+    config.optim.b2 = 0.999
+    config.optim.eps = 1e-8
+    config.optim.lr_milestones = (15, 30)  # epochs at which lr is multiplied by lr_gamma
+    config.optim.lr_gamma = 0.1
+
+    config.batch_size = 16  # global batch, over all devices and hosts
+    config.eval_batch_size = 16
+    config.num_epochs = 40
+    config.log_every_steps = 50
+    config.checkpoint_every_steps = 1000
+    config.keep_checkpoints = 3
+    config.select_on_test = False  # the official code selected its checkpoint on the test split
+    return config

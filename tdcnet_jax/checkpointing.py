@@ -1,0 +1,133 @@
+"""The checkpoint layout the whole project uses (orbax).
+
+A *model checkpoint* is an orbax composite checkpoint directory with two items:
+
+    <dir>/model/    {"params": ..., "batch_stats": ...} (StandardSave)
+    <dir>/config/   JSON: {"model": TDCNet attributes, "data": {"image_size": [H, W],
+                     "depth_min", "depth_max", "depth_norm", ...}, ...}
+
+``python -m tdcnet_jax.convert`` writes one; training writes one per step under
+``<workdir>/checkpoints/<step>/`` and adds its own items beside these two (optimizer state, data
+iterator, scheduler, step). ``load`` accepts any of: a model checkpoint, a
+``checkpoints/`` folder (latest step unless ``step`` is given) or a training workdir.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import orbax.checkpoint as ocp
+
+from tdcnet_jax.models import TDCNet, create_model
+
+MODEL_ITEM = "model"
+CONFIG_ITEM = "config"
+
+
+class CheckpointError(ValueError):
+    """A path that is not a readable tdcnet_jax checkpoint (the message says why)."""
+
+
+def model_config_dict(model: TDCNet) -> dict:
+    """TDCNet's attributes as JSON-able values (dtype as its name)."""
+    out = {}
+    for field in dataclasses.fields(model):
+        if field.name in ("parent", "name"):
+            continue
+        value = getattr(model, field.name)
+        if field.name == "dtype":
+            value = jnp.dtype(value).name
+        elif isinstance(value, tuple):
+            value = list(value)
+        out[field.name] = value
+    return out
+
+
+def _to_jsonable(tree: Any) -> Any:
+    return json.loads(json.dumps(tree, default=lambda o: o.tolist() if hasattr(o, "tolist")
+                                 else list(o) if isinstance(o, tuple) else str(o)))
+
+
+def save_model(directory: str | pathlib.Path, variables: Mapping[str, Any],
+               config: Mapping[str, Any]) -> pathlib.Path:
+    """Writes ``variables`` ({'params', 'batch_stats'}) and ``config`` as a model checkpoint."""
+    directory = pathlib.Path(directory).absolute()
+    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
+        ckptr.save(directory, args=ocp.args.Composite(**{
+            MODEL_ITEM: ocp.args.StandardSave(dict(variables)),
+            CONFIG_ITEM: ocp.args.JsonSave(_to_jsonable(dict(config))),
+        }))
+    return directory
+
+
+def is_model_checkpoint(path: pathlib.Path) -> bool:
+    return (path / MODEL_ITEM).is_dir() and (path / CONFIG_ITEM).is_dir()
+
+
+def resolve(path: str | pathlib.Path, step: int | None = None) -> pathlib.Path:
+    """The model-checkpoint directory that ``path`` designates (see the module docstring)."""
+    path = pathlib.Path(path).expanduser().absolute()
+    if not path.exists():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    if not path.is_dir():
+        raise CheckpointError(
+            f"{path} is a file, not a checkpoint directory; an official PyTorch checkpoint must "
+            f"first be converted: python -m tdcnet_jax.convert --torch {path} --out DIR")
+    if (path / "checkpoints").is_dir():
+        path = path / "checkpoints"
+    if is_model_checkpoint(path):
+        return path
+    steps = sorted(int(p.name) for p in path.iterdir() if p.name.isdigit() and p.is_dir())
+    if steps:
+        chosen = steps[-1] if step is None else step
+        if chosen not in steps:
+            raise CheckpointError(f"{path} has no step {chosen} (steps: {steps})")
+        if is_model_checkpoint(path / str(chosen)):
+            return path / str(chosen)
+    raise CheckpointError(
+        f"{path} is not a tdcnet_jax checkpoint: expected '{MODEL_ITEM}/' and '{CONFIG_ITEM}/' "
+        f"inside it, or numbered step folders holding them, or a 'checkpoints/' folder")
+
+
+def load_config(path: str | pathlib.Path, step: int | None = None) -> dict:
+    """The config stored with a checkpoint."""
+    directory = resolve(path, step)
+    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
+        restored = ckptr.restore(directory, args=ocp.args.Composite(
+            **{CONFIG_ITEM: ocp.args.JsonRestore()}))
+    return dict(restored[CONFIG_ITEM])
+
+
+def load(path: str | pathlib.Path, step: int | None = None) -> tuple[TDCNet, dict, dict]:
+    """Loads a checkpoint: returns ``(model, variables, config)``.
+
+    ``variables`` is ``{'params', 'batch_stats'}`` of float32 arrays on the default device.
+    """
+    directory = resolve(path, step)
+    config = load_config(directory)
+    if "model" not in config:
+        raise CheckpointError(f"{directory}: its config has no 'model' entry")
+    try:
+        model = create_model(config["model"])
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{directory}: its model config does not build a TDCNet: {e}") from e
+    from tdcnet_jax.convert import abstract_variables
+
+    abstract = abstract_variables(model)
+    sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding),
+                            abstract)
+    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
+        try:
+            restored = ckptr.restore(directory, args=ocp.args.Composite(
+                **{MODEL_ITEM: ocp.args.StandardRestore(abstract)}))
+        except (ValueError, KeyError) as e:
+            raise CheckpointError(f"{directory}: its weights do not fit the model its config "
+                                  f"describes: {e}") from e
+    return model, dict(restored[MODEL_ITEM]), config

@@ -1,0 +1,147 @@
+"""Writers of the official on-disk layouts, from arrays (for tests, benchmarks and generators).
+
+Each writer produces exactly the files the matching builder reads (spec/DATASETS.md), in the
+datasets' own encodings: 16-bit PNG depth in the camera's unit for TransCG, EXR metres (channel
+R) + PNG masks + JSON / YAML for ClearGrasp, HDF5 for Omniverse Object.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+
+os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+PathLike = str | os.PathLike
+
+
+def _png(path: pathlib.Path, array: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(os.fspath(path), array):
+        raise OSError(f"could not write {path}")
+
+
+def write_rgb(path: PathLike, rgb: np.ndarray, quality: int = 95) -> None:
+    """(H, W, 3) uint8 R, G, B -> PNG or JPEG (by the suffix)."""
+    path = pathlib.Path(path)
+    params = [cv2.IMWRITE_JPEG_QUALITY, quality] if path.suffix in (".jpg", ".jpeg") else []
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(os.fspath(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params):
+        raise OSError(f"could not write {path}")
+
+
+def write_exr(path: PathLike, r: np.ndarray, *, other: float = 0.0) -> None:
+    """(H, W) float32 -> EXR with channels R (the data) and G, B (filled with ``other``)."""
+    import OpenEXR  # noqa: PLC0415
+
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    r = np.ascontiguousarray(r, np.float32)
+    fill = np.full_like(r, other)
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with OpenEXR.File(header, {"R": r, "G": fill, "B": fill.copy()}) as exr:
+        exr.write(os.fspath(path))
+
+
+# ------------------------------------------------------------------------------------- TransCG
+
+TRANSCG_CAMERA_FILES = {1: "1-camIntrinsics-D435.npy", 2: "2-camIntrinsics-L515.npy"}
+
+
+def write_transcg_intrinsics(root: PathLike, camera: int, k: np.ndarray) -> None:
+    path = pathlib.Path(root) / "camera_intrinsics" / TRANSCG_CAMERA_FILES[camera]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.save(path, np.asarray(k, np.float64))
+
+
+def write_transcg_frame(root: PathLike, scene: int, view: int, camera: int, *, rgb: np.ndarray,
+                        depth: np.ndarray, depth_gt: np.ndarray, mask: np.ndarray) -> None:
+    """One perspective of one camera: rgb (H, W, 3) uint8, depth / depth_gt (H, W) uint16 in the
+    camera's unit (1 mm D435, 0.25 mm L515), mask (H, W) bool or uint8."""
+    folder = pathlib.Path(root) / f"scene{scene}" / str(view)
+    write_rgb(folder / f"rgb{camera}.png", rgb)
+    _png(folder / f"depth{camera}.png", np.asarray(depth, np.uint16))
+    _png(folder / f"depth{camera}-gt.png", np.asarray(depth_gt, np.uint16))
+    _png(folder / f"depth{camera}-gt-mask.png", (np.asarray(mask) != 0).astype(np.uint8) * 255)
+
+
+def write_transcg_metadata(root: PathLike, scenes: dict[int, dict]) -> None:
+    """scenes: {scene id: {"split": "train"|"test", "D435": [views], "L515": [views]}}."""
+    root = pathlib.Path(root)
+    meta = {"total_scenes": len(scenes), "perspective_num": 0, "train": [], "test": [],
+            "train_samples": 0, "test_samples": 0}
+    for scene, info in sorted(scenes.items()):
+        split = info["split"]
+        meta[split].append(scene)
+        meta[f"{split}_samples"] += len(info.get("D435", [])) + len(info.get("L515", []))
+        folder = root / f"scene{scene}"
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "metadata.json").write_text(json.dumps({
+            "type": "cluttered", "split": split,
+            "D435_valid_perspective_list": list(info.get("D435", [])),
+            "L515_valid_perspective_list": list(info.get("L515", []))}))
+    (root / "metadata.json").write_text(json.dumps(meta))
+
+
+# ---------------------------------------------------------------------------------- ClearGrasp
+
+
+def write_cleargrasp_synthetic_frame(scene_dir: PathLike, frame: int, *, rgb: np.ndarray,
+                                     depth_gt: np.ndarray, mask: np.ndarray,
+                                     meta: dict | None = None) -> None:
+    """rgb (H, W, 3) uint8, depth_gt (H, W) float32 metres, mask (H, W) bool; meta: the json."""
+    scene_dir = pathlib.Path(scene_dir)
+    name = f"{frame:09d}"
+    write_rgb(scene_dir / "rgb-imgs" / f"{name}-rgb.jpg", rgb)
+    _png(scene_dir / "segmentation-masks" / f"{name}-segmentation-mask.png",
+         (np.asarray(mask) != 0).astype(np.uint8) * 255)
+    write_exr(scene_dir / "depth-imgs-rectified" / f"{name}-depth-rectified.exr", depth_gt,
+              other=-1.0)
+    json_path = scene_dir / "json-files" / f"{name}-masks.json"
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    json_path.write_text(json.dumps(meta if meta is not None else {}))
+
+
+def write_cleargrasp_real_frame(camera_dir: PathLike, frame: int, *, rgb: np.ndarray,
+                                depth: np.ndarray, depth_gt: np.ndarray,
+                                mask: np.ndarray) -> None:
+    """One real frame: depth (sensor) and depth_gt (opaque scene) (H, W) float32 metres."""
+    prefix = pathlib.Path(camera_dir) / f"{frame:09d}"
+    write_rgb(f"{prefix}-transparent-rgb-img.jpg", rgb)
+    write_exr(f"{prefix}-transparent-depth-img.exr", depth, other=-1.0)
+    write_exr(f"{prefix}-opaque-depth-img.exr", depth_gt, other=-1.0)
+    _png(pathlib.Path(f"{prefix}-mask.png"), (np.asarray(mask) != 0).astype(np.uint8) * 255)
+
+
+def write_cleargrasp_camera_yaml(camera_dir: PathLike, fx: float, fy: float, cx: float,
+                                 cy: float) -> None:
+    path = pathlib.Path(camera_dir) / "camera_intrinsics.yaml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(f"fx: {fx!r}\nfy: {fy!r}\ncx: {cx!r}\ncy: {cy!r}\n")
+
+
+# ----------------------------------------------------------------------------------- Omniverse
+
+
+def write_omniverse_h5(path: PathLike, *, rgb: np.ndarray, disparity: np.ndarray,
+                       instance_seg: np.ndarray, semantic_seg: np.ndarray, focal_length: float,
+                       horizontal_aperture: float, vertical_aperture: float) -> None:
+    """One Omniverse sample: rgb (H, W, 3) uint8, disparity (H, W) (depth = 0.01 / disparity),
+    instance_seg (K, H, W) and semantic_seg (Ks, H, W) binary planes, camera scalars."""
+    import h5py  # noqa: PLC0415
+
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with h5py.File(path, "w") as f:
+        f["rgb_glass"] = np.asarray(rgb, np.uint8)
+        f["depth"] = np.asarray(disparity, np.float32)
+        f["instance_seg"] = np.asarray(instance_seg, np.uint8)
+        f["semantic_seg"] = np.asarray(semantic_seg, np.uint8)
+        camera = f.create_group("camera")
+        camera["focal_length"] = np.array([focal_length], np.float32)
+        camera["horizontal_aperture"] = np.array([horizontal_aperture], np.float32)
+        camera["vertical_aperture"] = np.array([vertical_aperture], np.float32)

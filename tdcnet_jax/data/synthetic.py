@@ -1,0 +1,118 @@
+"""The built-in dataset ``synthetic_transparent``: procedural transparent-object RGB-D scenes.
+
+Nothing to download: :func:`prepare` renders seeded table-top scenes (``synthetic_scenes``:
+layouts and the TransCG file layout; ``synthetic_render``: exact ray casting and shading;
+``synthetic_sensor``: what a D435 / L515 records) into ``DST/synthetic_transparent/raw`` in the
+TransCG layout (spec/DATASETS.md section 1), then reads them with the TransCG builder's code as
+the TFDS dataset ``synthetic_transparent`` (same features, units, sample order and intrinsics as
+``transcg``), so the real TransCG path is what gets exercised::
+
+    python -m tdcnet_jax.data.prepare --dataset synthetic --data_dir DST [--num_scenes N --seed S]
+
+What is in a sample (details in the three modules):
+- a textured table under a camera with D435- or L515-like intrinsics (1280 x 720 reference,
+  rays cast on the 240 x 320 grid the model uses, see ``synthetic_scenes``), 0.45-0.8 m away,
+  tilted 0-40 degrees; 3-7 boxes, cylinders and spheres, 1-3 of them transparent;
+- ``depth_gt``: exact ray-cast z-depth of the first surface, glass included; ``mask``: exactly
+  the pixels whose first surface is a transparent object;
+- ``rgb``: Lambert + Phong shading with shadows and varied textures on opaque surfaces; through
+  glass, the background refracted (Snell, in and out of the solid), Fresnel reflections, specular
+  highlights and bright edges;
+- ``depth``: sensor noise growing with distance, edge dropouts; over glass, holes on at least
+  half of each object's pixels and the background's (wrong) depth elsewhere.
+The transparent objects' true depth is thus absent from the input depth but inferable from the
+RGB (edges, highlights, distortion) and from context (objects rest on the table, whose depth the
+sensor reads around them).
+
+Splits: ``train`` and ``test`` (20 % of the scenes), drawn from disjoint seed sequences. The
+default 300 scenes x 1 perspective x 2 cameras give 480 train and 120 test samples, less the
+views with too little glass in sight.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import shutil
+
+from tdcnet_jax.data import files, transcg
+from tdcnet_jax.data.builder import CONFIG_RESIZED
+from tdcnet_jax.data.synthetic_scenes import GeneratorConfig, generate_raw
+
+NAME = "synthetic_transparent"
+RAW_FOLDER = "raw"  # DST/synthetic_transparent/raw: the generated TransCG-layout scenes
+GENERATOR_FILE = "generator.json"  # DST/synthetic_transparent/generator.json: what was made
+
+
+class SyntheticTransparent(transcg.TransCG):
+    """TransCG-format builder over the scenes written by :func:`prepare` (its manual_dir)."""
+
+    name = NAME
+    DATASET = "synthetic_transparent"
+    HOMEPAGE = ""
+    DOWNLOAD_URL = ""
+    CITATION = ""
+    MANUAL_DOWNLOAD_INSTRUCTIONS = (
+        "Nothing to download: `python -m tdcnet_jax.data.prepare --dataset synthetic "
+        "--data_dir DST` generates the scenes into DST/synthetic_transparent/raw and builds "
+        "the dataset from them.")
+    # Every scene's median depth lies in ~0.4-1.2 m; wider bounds still catch a unit error.
+    PLAUSIBLE_MEDIAN_DEPTH_M = (0.2, 3.0)
+
+    @classmethod
+    def _missing(cls, root: pathlib.Path, missing: list) -> files.DatasetNotFoundError:
+        lines = [f"{NAME}: the generated scenes under {root} are incomplete; missing:"]
+        lines += [f"  - {os.fspath(p)}" for p in missing]
+        lines.append("Generate them with tdcnet_jax.data.synthetic.prepare(data_dir) or "
+                     "`python -m tdcnet_jax.data.prepare --dataset synthetic --data_dir DST`.")
+        return files.DatasetNotFoundError("\n".join(lines))
+
+
+def dataset_folder(data_dir: str | os.PathLike) -> pathlib.Path:
+    """DST/synthetic_transparent: holds the TFDS configs, ``raw/`` and ``generator.json``."""
+    return pathlib.Path(data_dir).expanduser() / NAME
+
+
+def prepare(data_dir: str | os.PathLike, num_scenes: int = 300, seed: int = 0, *,
+            perspectives: int = 1, config: str = CONFIG_RESIZED, keep_raw: bool = False,
+            workers: int | None = None, num_threads: int | None = None) -> pathlib.Path:
+    """Generates the scenes and prepares the TFDS dataset ``synthetic_transparent``.
+
+    Args:
+      data_dir: the TFDS folder (DST); the dataset lands in DST/synthetic_transparent/.
+      num_scenes, seed, perspectives: what to generate (see ``GeneratorConfig``); the same
+        values give the same bytes.
+      config: the builder config, "resized" (240 x 320, default) or "native" (1280 x 720).
+      keep_raw: keep DST/synthetic_transparent/raw (about 0.8 MB per scene) after the build;
+        by default it is deleted, and regenerated if another config is prepared later.
+      workers: generator processes (default: the available cores, at most 8).
+      num_threads: the builder's decoding threads.
+    Returns:
+      The prepared builder's data folder. If the dataset is already prepared with the same
+      generator arguments nothing is done; with other arguments a ValueError says so.
+    """
+    import tensorflow_datasets as tfds  # noqa: PLC0415
+
+    gen = GeneratorConfig(num_scenes=num_scenes, seed=seed, perspectives=perspectives)
+    folder = dataset_folder(data_dir)
+    record = folder / GENERATOR_FILE
+    builder = SyntheticTransparent(config=config, data_dir=os.fspath(folder.parent),
+                                   num_threads=num_threads)
+    previous = json.loads(record.read_text()) if record.is_file() else None
+    if previous is not None and previous != gen.to_json():
+        raise ValueError(f"{folder} holds {NAME} generated with {previous}, not "
+                         f"{gen.to_json()}; use another data_dir or delete {folder}")
+    if builder.is_prepared():
+        print(f"{NAME}/{config}: already prepared in {builder.data_dir}; nothing to do")
+        return pathlib.Path(builder.data_dir)
+    raw = folder / RAW_FOLDER
+    generate_raw(raw, gen, workers=workers)
+    builder.download_and_prepare(
+        download_config=tfds.download.DownloadConfig(manual_dir=os.fspath(raw)))
+    record.write_text(json.dumps(gen.to_json(), indent=2))
+    if not keep_raw:
+        shutil.rmtree(raw)
+    splits = {k: v.num_examples for k, v in builder.info.splits.items()}
+    print(f"{NAME}/{config}: wrote {splits} to {builder.data_dir}")
+    return pathlib.Path(builder.data_dir)

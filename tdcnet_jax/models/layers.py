@@ -1,0 +1,220 @@
+"""Building blocks shared by the branches, the fusion and the decoder.
+
+Everything here follows the PyTorch semantics the published weights were trained with (BatchNorm
+running statistics, reflection padding), and is written so that its gradients are fast on every
+XLA backend: XLA:CPU computes the kernel gradient of a ``feature_group_count`` convolution and of a
+strided transposed convolution very slowly, so those two are expressed as slices and einsums.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Dtype = Any
+
+
+class BatchNorm(nn.Module):
+    """BatchNorm2d with PyTorch's semantics, over NHWC (or any (..., C)) inputs.
+
+    Train mode normalizes with the biased batch variance and updates the running statistics as
+    PyTorch does: ``running = (1 - momentum) * running + momentum * batch``, with the *unbiased*
+    batch variance for ``running_var`` (flax's BatchNorm uses the biased one and the opposite
+    momentum convention). Statistics are computed in float32 whatever the compute dtype. Under jit
+    with the batch sharded over devices the means are global-batch means.
+
+    Variables: params ``scale``, ``bias``; batch_stats ``mean``, ``var``.
+    """
+
+    momentum: float = 0.1
+    epsilon: float = 1e-5
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool,
+                 input_bias: jax.Array | None = None) -> jax.Array:
+        """Normalizes ``x + input_bias`` (``input_bias``: (C,), the preceding conv's bias).
+
+        Passing the conv's bias here instead of adding it first is the same function, but in train
+        mode the bias then has an exactly zero gradient (the batch mean removes it) instead of a
+        rounding-noise one that Adam would amplify into a random walk.
+        """
+        features = x.shape[-1]
+        scale = self.param("scale", nn.initializers.ones, (features,), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (features,), jnp.float32)
+        running_mean = self.variable("batch_stats", "mean", jnp.zeros, (features,), jnp.float32)
+        running_var = self.variable("batch_stats", "var", jnp.ones, (features,), jnp.float32)
+        stats_dtype = jnp.promote_types(x.dtype, jnp.float32)  # float32, or float64 under x64
+        shift_in = 0.0 if input_bias is None else input_bias.astype(stats_dtype)
+        if train:
+            axes = tuple(range(x.ndim - 1))
+            xf = x.astype(stats_dtype)
+            mean = jnp.mean(xf, axes)
+            var = jnp.mean(jnp.square(xf - mean), axes)
+            if not self.is_initializing():
+                n = int(np.prod(x.shape[:-1]))
+                unbiased = var * (n / max(n - 1, 1))
+                m = self.momentum
+                running_mean.value = (1 - m) * running_mean.value + m * jax.lax.stop_gradient(
+                    mean + shift_in)
+                running_var.value = (1 - m) * running_var.value + m * jax.lax.stop_gradient(
+                    unbiased)
+        else:
+            mean, var = running_mean.value - shift_in, running_var.value
+        mul = jax.lax.rsqrt(var + self.epsilon) * scale
+        shift = bias - mean * mul
+        return (x * mul.astype(self.dtype) + shift.astype(self.dtype)).astype(self.dtype)
+
+
+def reflect_pad(x: jax.Array, pad: int) -> jax.Array:
+    """PyTorch ``padding_mode='reflect'`` on the spatial axes of (B, H, W, C)."""
+    return jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)), mode="reflect")
+
+
+def conv(features: int, kernel: int, *, stride: int = 1, padding: int | None = None,
+         use_bias: bool = True, dtype: Dtype = jnp.float32, name: str | None = None) -> Conv2d:
+    """A PyTorch-style Conv2d (zero padding ``padding``, default ``kernel // 2``) in NHWC."""
+    pad = kernel // 2 if padding is None else padding
+    return Conv2d(features, kernel, stride, pad, use_bias, dtype=dtype, name=name)
+
+
+class Conv2d(nn.Module):
+    """Zero-padded 2-D convolution, NHWC, kernel (k, k, in, out) as ``flax.linen.Conv``.
+
+    ``return_bias=True`` returns ``(conv_without_bias, bias)`` so that a following BatchNorm can
+    take the bias as ``input_bias`` (see ``BatchNorm``).
+    """
+
+    features: int
+    kernel_size: int
+    stride: int = 1
+    padding: int = 0
+    use_bias: bool = True
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, return_bias: bool = False):
+        k = self.kernel_size
+        kernel = self.param("kernel", nn.initializers.lecun_normal(),
+                            (k, k, x.shape[-1], self.features))
+        p = self.padding
+        y = jax.lax.conv_general_dilated(
+            x.astype(self.dtype), kernel.astype(self.dtype), (self.stride, self.stride),
+            ((p, p), (p, p)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        if not self.use_bias:
+            return (y, None) if return_bias else y
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        return (y, bias) if return_bias else y + bias.astype(self.dtype)
+
+
+def shifted_depthwise_conv(inputs: list[jax.Array], kernel: jax.Array) -> jax.Array:
+    """Sum over inputs t of a depthwise VALID conv of ``inputs[t]`` with ``kernel[:, :, t]``.
+
+    inputs: T arrays (B, H + k - 1, W + k - 1, C) (already padded); kernel: (k, k, T, C).
+    Returns (B, H, W, C). Written as k*k shifted slices so XLA fuses it into one loop and its
+    kernel gradient is a plain reduction (fast on CPU, unlike ``feature_group_count``).
+    """
+    k = kernel.shape[0]
+    b, hp, wp, c = inputs[0].shape
+    h, w = hp - k + 1, wp - k + 1
+    out = jnp.zeros((b, h, w, c), inputs[0].dtype)
+    for t, x in enumerate(inputs):
+        for dy in range(k):
+            for dx in range(k):
+                out = out + x[:, dy:dy + h, dx:dx + w, :] * kernel[dy, dx, t]
+    return out
+
+
+class PairedGroupConv(nn.Module):
+    """Grouped conv with one group per channel over the interleave ``[a_0, b_0, a_1, b_1, ...]``.
+
+    This is ``Conv2d(2C, C, k, groups=C)`` applied to the channel shuffle of ``a`` and ``b`` (the
+    MFFM's "CS" then "GConv"): output channel c sees only ``a_c`` and ``b_c``. The kernel has
+    flax's grouped layout (k, k, 2, C), index 2 choosing ``a`` (0) or ``b`` (1).
+
+    a, b: (B, H, W, C) -> (B, H, W, C). ``pad_mode``: "reflect" (the official code) or "zeros".
+    """
+
+    kernel_size: int = 7
+    pad_mode: str = "reflect"
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, a: jax.Array, b: jax.Array) -> jax.Array:
+        c = a.shape[-1]
+        k = self.kernel_size
+        # PyTorch's default init: U(-1/sqrt(fan_in), 1/sqrt(fan_in)), fan_in = 2 * k * k.
+        bound = 1.0 / np.sqrt(2 * k * k)
+        init = nn.initializers.uniform(2 * bound)
+        kernel = self.param("kernel", lambda key, s: init(key, s) - bound, (k, k, 2, c))
+        bias = self.param("bias", lambda key, s: init(key, s) - bound, (c,))
+        pad = k // 2
+        if self.pad_mode == "reflect":
+            padded = [reflect_pad(a, pad), reflect_pad(b, pad)]
+        else:
+            padded = [jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0))) for x in (a, b)]
+        padded = [x.astype(self.dtype) for x in padded]
+        out = shifted_depthwise_conv(padded, kernel.astype(self.dtype))
+        return out + bias.astype(self.dtype)
+
+
+class ConvTranspose2x2(nn.Module):
+    """``ConvTranspose2d(in, out, kernel_size=2, stride=2)``: every input pixel becomes a 2x2 block.
+
+    The kernel is stored as ``flax.linen.ConvTranspose(features, (2, 2), strides=(2, 2),
+    padding="VALID")`` stores it (shape (2, 2, in, out)), so the two are interchangeable; the
+    computation is one einsum, whose kernel gradient XLA:CPU computes far faster than that of a
+    strided transposed convolution.
+
+    x: (B, H, W, in) -> (B, 2H, 2W, out).
+    """
+
+    features: int
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, return_bias: bool = False):
+        in_features = x.shape[-1]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(),
+                            (2, 2, in_features, self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        # flax's (non-transposed) kernel layout is spatially flipped relative to the scatter taps.
+        taps = kernel[::-1, ::-1].astype(self.dtype)
+        y = jnp.einsum("bhwc,klco->bhkwlo", x.astype(self.dtype), taps)
+        b, h, _, w, _, o = y.shape
+        y = y.reshape(b, 2 * h, 2 * w, o)
+        return (y, bias) if return_bias else y + bias.astype(self.dtype)
+
+
+class DropPath(nn.Module):
+    """Stochastic depth: zeroes a whole sample's residual branch with probability ``rate``.
+
+    Active only when ``deterministic`` is False; draws from the ``dropout`` rng stream. Survivors
+    are scaled by 1 / (1 - rate), as timm's ``drop_path``.
+    """
+
+    rate: float
+
+    @nn.compact
+    def __call__(self, x: jax.Array, deterministic: bool) -> jax.Array:
+        if self.rate == 0.0 or deterministic:
+            return x
+        keep = 1.0 - self.rate
+        shape = (x.shape[0],) + (1,) * (x.ndim - 1)
+        mask = jax.random.bernoulli(self.make_rng("dropout"), keep, shape)
+        return jnp.where(mask, x / keep, jnp.zeros_like(x))
+
+
+def avg_pool_half(x: jax.Array) -> jax.Array:
+    """``AdaptiveAvgPool2d((H // 2, W // 2))`` for even H and W: the mean of each 2x2 block.
+
+    x: (B, H, W, C) -> (B, H/2, W/2, C).
+    """
+    b, h, w, c = x.shape
+    if h % 2 or w % 2:
+        raise ValueError(f"avg_pool_half needs even spatial sizes, got {h}x{w}")
+    return x.reshape(b, h // 2, 2, w // 2, 2, c).mean(axis=(2, 4))

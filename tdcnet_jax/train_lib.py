@@ -1,0 +1,183 @@
+"""Train state, the jit-compiled train step and the eval step.
+
+The pure pieces (``loss_fn``, ``train_step``, ``eval_step``) compose with any flax model called as
+``model.apply(variables, rgb, depth, train=..., mutable=["batch_stats"], rngs={"dropout": k})``
+that returns (B, H, W) depth in metres. ``make_train_step`` / ``make_eval_step`` jit them, with
+the state donated, and pin shardings to a ``sharding.create_mesh`` mesh when one is given:
+parameters and optimizer state replicated, the batch split along ``"data"``. Under jit the
+global batch is one array, so BatchNorm statistics are global-batch ones on any device count.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+from flax.training import train_state
+
+from tdcnet_jax import losses, metrics, sharding
+
+Batch = Mapping[str, jax.Array]
+
+
+class TrainState(train_state.TrainState):
+    """flax TrainState plus BatchNorm statistics, the dropout rng and a skip counter.
+
+    step: int32, number of updates applied (equal to optax's count, so ``lr_fn(step)`` is the
+    lr of the next update); skipped_steps: int32, number of batches whose loss or gradient was
+    non-finite and whose update was dropped; rng: uint32 (2,) key, split once per train step.
+    lr_fn: the optimizer's lr schedule (static), for logging; None if unknown.
+    """
+
+    batch_stats: Any = struct.field(pytree_node=True)
+    rng: jax.Array = struct.field(pytree_node=True)
+    skipped_steps: jax.Array = struct.field(pytree_node=True)
+    lr_fn: Callable | None = struct.field(pytree_node=False, default=None)
+
+
+def create_train_state(model: nn.Module, tx: optax.GradientTransformation, rng: jax.Array,
+                       image_size: tuple[int, int], *, lr_fn: Callable | None = None,
+                       mesh: jax.sharding.Mesh | None = None) -> TrainState:
+    """Initialises the model on a dummy (1, H, W) input and the optimizer on its parameters.
+
+    rng: uint32 (2,) key (``jax.random.PRNGKey``); image_size: (H, W), multiples of 16 for
+    TDCNet. With ``mesh`` the state is replicated over it.
+    """
+    init_rng, state_rng = jax.random.split(rng)
+    h, w = image_size
+    rgb = jnp.zeros((1, h, w, 3), jnp.float32)
+    depth = jnp.zeros((1, h, w), jnp.float32)
+    variables = jax.jit(functools.partial(model.init, train=False))({"params": init_rng}, rgb,
+                                                                     depth)
+    params = variables["params"]
+    state = TrainState(
+        step=jnp.zeros((), jnp.int32),
+        apply_fn=model.apply,
+        params=params,
+        tx=tx,
+        opt_state=tx.init(params),
+        batch_stats=variables.get("batch_stats", {}),
+        rng=state_rng,
+        skipped_steps=jnp.zeros((), jnp.int32),
+        lr_fn=lr_fn,
+    )
+    return sharding.replicate(state, mesh) if mesh is not None else state
+
+
+def loss_fn(params: Any, batch_stats: Any, batch: Batch, beta: jax.Array, rng: jax.Array, *,
+            apply_fn: Callable, loss_config: Any):
+    """The training objective of one batch, differentiable in ``params``.
+
+    Forward in train mode (BatchNorm on batch statistics, drop path on ``rng``), then
+    ``losses.total_loss``. Returns (loss, (parts, new_batch_stats)).
+    """
+    variables = {"params": params, "batch_stats": batch_stats}
+    pred, updates = apply_fn(variables, batch["rgb"], batch["depth"], train=True,
+                             mutable=["batch_stats"], rngs={"dropout": rng})
+    loss, parts = losses.total_loss(pred, batch, beta, loss_config)
+    return loss, (parts, updates.get("batch_stats", batch_stats))
+
+
+def _select(keep_new: jax.Array, new: Any, old: Any) -> Any:
+    return jax.tree.map(lambda a, b: jnp.where(keep_new, a, b), new, old)
+
+
+def train_step(state: TrainState, batch: Batch, beta: jax.Array, *,
+               loss_config: Any) -> tuple[TrainState, dict[str, jax.Array]]:
+    """One AdamW step on one batch. Pure; jit it with ``make_train_step``.
+
+    beta: float32 scalar, the smooth-loss weight (traced, so new values never recompile).
+    A batch whose loss or gradient norm is not finite leaves params, opt_state, batch_stats
+    and step bit-identical and increments ``skipped_steps``.
+    Returns (new_state, metrics) with float32 scalars loss, depth_loss, smooth_loss (the
+    unweighted term), grad_norm, lr (of this update), beta and skipped (1.0 if dropped).
+    """
+    rng, step_rng = jax.random.split(state.rng)
+    grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+    (loss, (parts, new_batch_stats)), grads = grad_fn(
+        state.params, state.batch_stats, batch, beta, step_rng, apply_fn=state.apply_fn,
+        loss_config=loss_config)
+    grad_norm = optax.tree.norm(grads)
+    finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+    updated = state.apply_gradients(grads=grads, batch_stats=new_batch_stats)
+    new_state = state.replace(
+        step=jnp.where(finite, updated.step, state.step),
+        params=_select(finite, updated.params, state.params),
+        opt_state=_select(finite, updated.opt_state, state.opt_state),
+        batch_stats=_select(finite, updated.batch_stats, state.batch_stats),
+        rng=rng,
+        skipped_steps=state.skipped_steps + jnp.where(finite, 0, 1).astype(jnp.int32),
+    )
+    out = dict(parts)
+    out["grad_norm"] = grad_norm
+    out["beta"] = jnp.asarray(beta, jnp.float32)
+    out["skipped"] = jnp.where(finite, 0.0, 1.0)
+    if state.lr_fn is not None:
+        out["lr"] = jnp.asarray(state.lr_fn(state.step), jnp.float32)
+    return new_state, out
+
+
+def eval_step(state: TrainState, batch: Batch, *, loss_config: Any,
+              protocol: str = "official") -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Eval-mode forward and the batch's metric sums (``metrics.metric_sums``, honouring
+    ``batch["valid"]``) together with ``losses.loss_sums``.
+
+    Returns (pred (B, H, W) float32 metres, sums); feed sums to ``metrics.MetricAccumulator``.
+    """
+    variables = {"params": state.params, "batch_stats": state.batch_stats}
+    pred = state.apply_fn(variables, batch["rgb"], batch["depth"], train=False)
+    sums = metrics.metric_sums(pred, batch["depth_gt"], batch["mask"], batch.get("valid"),
+                               protocol=protocol)
+    valid = batch.get("valid")
+    if valid is None:
+        valid = jnp.ones(pred.shape[0], bool)
+    sums.update(losses.loss_sums(pred, {**batch, "valid": valid}, loss_config))
+    return pred, sums
+
+
+def _as_beta(beta: Any) -> Any:
+    # One dtype for every beta (python floats are weakly typed), so the cache key never changes.
+    if isinstance(beta, jax.core.Tracer):
+        return beta.astype(jnp.float32)
+    return np.asarray(beta, np.float32)
+
+
+def make_train_step(loss_config: Any, *, mesh: jax.sharding.Mesh | None = None,
+                    donate: bool = True) -> Callable:
+    """``train_step(state, batch, beta) -> (state, metrics)`` jitted, the state donated.
+
+    The returned function's ``.jitted`` attribute is the underlying ``jax.jit`` object (for
+    ``lower``, cost analysis, or ``_cache_size()`` to count compilations).
+    """
+    step = functools.partial(train_step, loss_config=loss_config)
+    kwargs: dict[str, Any] = {"donate_argnums": (0,) if donate else ()}
+    if mesh is not None:
+        rep = sharding.replicated_sharding(mesh)
+        kwargs["in_shardings"] = (rep, sharding.batch_sharding(mesh), rep)
+        kwargs["out_shardings"] = (rep, rep)
+    jitted = jax.jit(step, **kwargs)
+
+    @functools.wraps(train_step)
+    def run(state: TrainState, batch: Batch, beta: Any):
+        return jitted(state, batch, _as_beta(beta))
+
+    run.jitted = jitted
+    return run
+
+
+def make_eval_step(loss_config: Any, *, protocol: str = "official",
+                   mesh: jax.sharding.Mesh | None = None) -> Callable:
+    """``eval_step(state, batch) -> (pred, sums)`` jitted (the state is not donated)."""
+    step = functools.partial(eval_step, loss_config=loss_config, protocol=protocol)
+    if mesh is None:
+        return jax.jit(step)
+    rep = sharding.replicated_sharding(mesh)
+    data = sharding.batch_sharding(mesh)
+    return jax.jit(step, in_shardings=(rep, data), out_shardings=(data, rep))

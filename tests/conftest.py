@@ -1,0 +1,71 @@
+"""Shared test fixtures.
+
+Parity fixtures live outside the repo (``$TDCNET_REF_CASES``, set by ``.ci/run``). Outside CI a
+missing fixture or optional package skips the test; under ``CI=true`` it fails instead.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import subprocess
+import sys
+import textwrap
+
+import jax
+import pytest
+
+# RngBitGenerator keys compile several times faster than threefry on XLA:CPU, where parameter
+# initialization otherwise dominates the suite's compile time. Tests never depend on the stream.
+jax.config.update("jax_default_prng_impl", "rbg")
+
+IN_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
+REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _missing(reason: str):
+    if IN_CI:
+        pytest.fail(f"{reason} (required under CI=true)")
+    pytest.skip(reason)
+
+
+@pytest.fixture(scope="session")
+def ref_cases_dir() -> pathlib.Path:
+    """The folder of official-model parity fixtures (``$TDCNET_REF_CASES``)."""
+    root = os.environ.get("TDCNET_REF_CASES")
+    if not root:
+        _missing("TDCNET_REF_CASES is not set")
+    path = pathlib.Path(root)
+    if not (path / "seed1_96x128_b2" / "state_dict.npz").is_file():
+        _missing(f"parity fixtures not found under {path}")
+    return path
+
+
+@pytest.fixture(scope="session")
+def torch_module():
+    """The torch module, needed only by conversion tests."""
+    try:
+        import torch  # noqa: PLC0415
+    except ImportError:
+        _missing("torch is not installed (pip install torch==2.13.0)")
+    return torch
+
+
+def run_python(code: str, *, devices: int = 1, env: dict | None = None, timeout: int = 600,
+               cwd: str | os.PathLike | None = None) -> subprocess.CompletedProcess:
+    """Runs ``code`` in a fresh interpreter with ``devices`` forced CPU devices.
+
+    Multi-device behaviour needs the flag before jax is imported, hence a subprocess.
+    """
+    full_env = dict(os.environ)
+    full_env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    full_env["JAX_PLATFORMS"] = "cpu"
+    full_env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + full_env.get("PYTHONPATH", "")
+    if env:
+        full_env.update(env)
+    proc = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env=full_env,
+                          capture_output=True, text=True, timeout=timeout, cwd=cwd)
+    if proc.returncode != 0:
+        raise AssertionError(
+            f"subprocess failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
+    return proc

@@ -1,0 +1,179 @@
+"""Parity with the official PyTorch model on ``$TDCNET_REF_CASES/seed1_96x128_b2``.
+
+The fixture holds a random-init official state_dict, inputs, the eval output with every
+intermediate stage, and one train-mode step (output, gradients of a masked L2 loss, BatchNorm
+buffers after the step), all made with the official code. Tolerances: max |ours - ref| / max |ref|.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import traverse_util
+
+from tdcnet_jax.convert import _to_flax_layout, from_torch_state_dict, torch_name
+from tdcnet_jax.models import TDCNet
+
+CASE = "seed1_96x128_b2"
+
+
+def rel_err(ours, ref) -> float:
+    ours, ref = np.asarray(ours, np.float64), np.asarray(ref, np.float64)
+    assert ours.shape == ref.shape, (ours.shape, ref.shape)
+    return float(np.abs(ours - ref).max() / max(np.abs(ref).max(), 1e-30))
+
+
+@pytest.fixture(scope="module")
+def case(ref_cases_dir):
+    root = ref_cases_dir / CASE
+    state_dict = dict(np.load(root / "state_dict.npz"))
+    inputs = np.load(root / "inputs.npz")
+    return {
+        "root": root,
+        "state_dict": state_dict,
+        "rgb": inputs["rgb"].transpose(0, 2, 3, 1),  # NCHW -> NHWC
+        "depth": inputs["depth"],
+        "variables": from_torch_state_dict(state_dict),
+    }
+
+
+def test_converted_parameter_count_matches_official(case):
+    meta = json.loads((case["root"] / "state_dict.json").read_text())
+    unused = set(json.loads((case["root"] / "meta.json").read_text())["train_step"][
+        "params_without_grad"])
+    official = sum(int(np.prod(k["shape"])) for k in meta["keys"]
+                   if k["kind"] == "param" and k["key"] not in unused)
+    ours = sum(x.size for x in jax.tree.leaves(case["variables"]["params"]))
+    assert official == 6_360_086
+    assert ours == official
+
+
+def _fixture_name(path: str) -> str | None:
+    """Our sown intermediate path -> the fixture's entry name."""
+    rules = [
+        (r"^resnet/stem$", "resnet.stem"),
+        (r"^resnet/stage(\d)$", r"resnet.\1"),
+        (r"^swin/patch_embed_out$", "swin.patch_embed"),
+        (r"^swin/layers_(\d)_downsample_out$", r"swin.layers.\1.downsample"),
+        (r"^swin/layers_(\d)_blocks_(\d)_out$", r"swin.layers.\1.blocks.\2"),
+        (r"^fused_(\d)$", r"fused.\1"),
+        (r"^fusion/MFFM(\d)/pooled$", r"decoder.MFFM\1.pooled"),
+        (r"^fusion/MFFM(\d)/(ca|sa|pa)_out$", r"decoder.MFFM\1.\2"),
+        (r"^fusion/MFFM(\d)/out$", r"decoder.MFFM\1"),
+        (r"^decoder/up(\d)/net$", r"decoder.up\1.net"),
+        (r"^decoder/up(\d)_out$", r"decoder.up\1"),
+        (r"^decoder_out$", "decoder"),
+        (r"^final/pre_relu$", "final.pre_relu"),
+    ]
+    for pattern, repl in rules:
+        if re.match(pattern, path):
+            return re.sub(pattern, repl, path)
+    return None
+
+
+def _to_nhwc(ref: np.ndarray, like: np.ndarray) -> np.ndarray:
+    if ref.ndim == 3:  # Swin tokens (B, H*W, C)
+        return ref.reshape(like.shape)
+    return ref.transpose(0, 2, 3, 1)
+
+
+def test_eval_output_and_every_intermediate(case):
+    ref = np.load(case["root"] / "eval_outputs.npz")
+    model = TDCNet()
+    out, state = jax.jit(lambda v, r, d: model.apply(v, r, d, train=False,
+                                                     mutable=["intermediates"]))(
+        case["variables"], case["rgb"], case["depth"])
+    assert rel_err(out, ref["out"][:, 0]) < 1e-4
+
+    flat = traverse_util.flatten_dict(state["intermediates"], sep="/")
+    compared = {"out"}
+    for path, value in flat.items():
+        name = _fixture_name(path)
+        assert name is not None, f"unmapped intermediate {path}"
+        ours = np.asarray(value[0])
+        err = rel_err(ours, _to_nhwc(ref[name], ours))
+        assert err < 1e-4, f"{name}: relative error {err:.2e}"
+        compared.add(name)
+    # The Swin stage outputs swin.<i> are the last block of each stage.
+    for i, last in enumerate((1, 1, 5, 1)):
+        ours = np.asarray(flat[f"swin/layers_{i}_blocks_{last}_out"][0])
+        assert rel_err(ours, _to_nhwc(ref[f"swin.{i}"], ours)) < 1e-4
+        compared.add(f"swin.{i}")
+    assert compared == set(ref.files)
+
+
+# Conv biases feeding a train-mode BatchNorm: their true gradient is exactly zero.
+BN_FED_BIASES = {f"decoder.up{k}._net.{i}.bias" for k in range(1, 5) for i in (0, 3)} | {
+    f"decoder.up{k}.up_net.0.bias" for k in range(1, 5)} | {"final.0.bias"}
+# Gradients that reach their tensor without passing back through decoder.up2.up_net.1, a
+# BatchNorm with eps = 128 (the official quirk) whose backward pass, on this fixture, cancels about
+# three digits. Upstream of it the fixture's own float32 gradients are up to 4.8e-2 (max-abs, of
+# max |g|) and 7.5e-3 (Frobenius) away from the official model's float64 gradients (measured by
+# running the official code in float64), while ours are within 1.3e-3 / 5.6e-4 of those. So the
+# 1e-3 bound is asserted where the fixture is accurate to it, and the fixture's accuracy bounds the
+# comparison elsewhere.
+ACCURATE_FIXTURE_PREFIXES = ("final.", "decoder.up4.", "decoder.up3.", "decoder.up2.up_net.1.")
+
+
+def test_train_mode_output_gradients_and_batch_stats(case):
+    ref = np.load(case["root"] / "train_step.npz")
+    model = TDCNet(drop_path_rate=0.0)  # how the fixture was made
+    gt = jnp.asarray(ref["gt"])
+    mask = jnp.asarray(ref["loss_mask"])
+    batch_stats = case["variables"]["batch_stats"]
+
+    def loss_fn(params):
+        out, updates = model.apply({"params": params, "batch_stats": batch_stats}, case["rgb"],
+                                   case["depth"], train=True, mutable=["batch_stats"])
+        err = jnp.where(mask, (out - gt) ** 2, 0.0)
+        return err.sum() / mask.sum(), (out, updates["batch_stats"])
+
+    (loss, (out, new_stats)), grads = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(
+        case["variables"]["params"])
+    assert rel_err(out, ref["out"][:, 0]) < 1e-4
+    assert abs(float(loss) - float(ref["loss"])) <= 1e-4 * abs(float(ref["loss"]))
+
+    flat_grads = traverse_util.flatten_dict(grads)
+    assert len(flat_grads) == sum(k.startswith("grad/") for k in ref.files)
+    by_name = {torch_name(p): (p, g) for p, g in flat_grads.items()}
+    for name in BN_FED_BIASES:
+        path, g = by_name[name]
+        weight = by_name[name.replace(".bias", ".weight")][1]
+        assert float(jnp.abs(g).max()) < 1e-6 * float(jnp.abs(weight).max()), name
+    n_strict = 0
+    for name, (path, g) in by_name.items():
+        if name in BN_FED_BIASES:
+            continue
+        want = _to_flax_layout(path, ref[f"grad/{name}"], g.shape)
+        err = rel_err(g, want)
+        if name.startswith(ACCURATE_FIXTURE_PREFIXES):
+            n_strict += 1
+            assert err < 1e-3, f"gradient of {name}: relative error {err:.2e}"
+        else:
+            fro = float(np.linalg.norm(np.asarray(g, np.float64) - want) / np.linalg.norm(want))
+            assert err < 5e-2 and fro < 1e-2, f"gradient of {name}: {err:.2e} max, {fro:.2e} fro"
+    assert n_strict == 25
+
+    flat_stats = traverse_util.flatten_dict(new_stats)
+    # mean, var and num_batches_tracked per BatchNorm in the fixture; mean and var here.
+    assert len(flat_stats) // 2 * 3 == sum(k.startswith("buffer_after/") for k in ref.files)
+    for path, value in flat_stats.items():
+        want = ref[f"buffer_after/{torch_name(path)}"]
+        err = rel_err(value, want)
+        assert err < 1e-4, f"{torch_name(path)} after the step: relative error {err:.2e}"
+
+
+def test_bfloat16_compute_close_to_float32(case):
+    ref = np.load(case["root"] / "eval_outputs.npz")["out"][:, 0]
+    model = TDCNet(dtype=jnp.bfloat16)
+    out = jax.jit(lambda v, r, d: model.apply(v, r, d))(case["variables"], case["rgb"],
+                                                         case["depth"])
+    assert out.dtype == jnp.float32
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(case["variables"]))
+    err = rel_err(out, ref)
+    assert 0 < err < 5e-2  # bf16 really ran (not bit-equal) and stays close
