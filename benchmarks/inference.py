@@ -1,4 +1,4 @@
-"""Eval-forward throughput of the full TDCNet, against the official PyTorch model on the same machine.
+"""Eval-forward throughput of the full TDCNet against the official PyTorch model, same machine.
 
     python benchmarks/inference.py [--batch_sizes 1 8] [--height 240 --width 320]
                                    [--dtype float32|bfloat16] [--official_repo PATH|''] [--json]

@@ -1,6 +1,6 @@
 """Builds the official PyTorch TDCNet at run time, for same-machine timing baselines.
 
-The official code is read from a checkout or bare git mirror of XianghuiFan/TDCNet (``--official_repo``)
+The official code is read from a checkout or bare git mirror of XianghuiFan/TDCNet
 into a temporary package; nothing of it is stored in this repository.
 """
 

@@ -25,8 +25,18 @@ def get_config() -> ml_collections.ConfigDict:
             num_heads=(3, 6, 12, 24),
             window_size=7,
             decoder_features=128,
+            stem_features=64,  # the CNN branch's 7x7 stem
+            resnet_blocks=(2, 2, 2, 2),  # BasicBlocks per CNN stage
             drop_path_rate=0.1,
-            mffm_variant="official",
+            mffm_variant="official",  # "official" or "paper" (the paper's MFFM formula)
+            # The paper's ablations (TDCNet's docstring maps each table row to these): branch A
+            # ("backboneA") and branch B, backbone "cnn" | "swin", input "depth" | "rgb" | "rgbd";
+            # multi-scale fusion "mffm" | "ffm" (ToDE-Trans) | "none".
+            backbone_a="cnn",
+            input_a="depth",
+            backbone_b="swin",
+            input_b="rgbd",
+            fusion="mffm",
             dtype="float32",
         )
     )
@@ -57,6 +67,8 @@ def get_config() -> ml_collections.ConfigDict:
     # their sizes (every sample of the union equally likely, as the official concatenation).
     config.data.train_weights = ""
     config.data.read_threads = 1  # threads per worker reading batches (grain ReadOptions)
+    # The built-in procedural dataset (tdcnet_jax.data.synthetic), generated on first use.
+    config.data.synthetic = ml_collections.ConfigDict(dict(num_scenes=300, seed=0))
 
     config.loss = ml_collections.ConfigDict()
     config.loss.depth_loss = "l2"  # "l2" (paper), "l1" (official configs), "huber"
@@ -80,7 +92,12 @@ def get_config() -> ml_collections.ConfigDict:
     config.eval_batch_size = 16
     config.num_epochs = 40
     config.log_every_steps = 50
-    config.checkpoint_every_steps = 1000
-    config.keep_checkpoints = 3
-    config.select_on_test = False  # the official code selected its checkpoint on the test split
+    config.checkpoint_every_steps = 1000  # and at the end of every epoch
+    config.keep_checkpoints = 3  # latest ones kept, besides the best by validation RMSE
+    config.eval_protocol = "official"  # "official" (144x256 nearest, PROTOCOL.md 4) or "full"
+    # Checkpoint selection: by the validation slice of the training split (data.val_fraction).
+    # The official code selected by test-split loss; select_on_test=True selects by the RMSE on
+    # the first test set instead, and results.json says so.
+    config.select_on_test = False
+    config.num_eval_pictures = 4  # error-map pictures per test set at the end
     return config

@@ -131,3 +131,83 @@ def load(path: str | pathlib.Path, step: int | None = None) -> tuple[TDCNet, dic
             raise CheckpointError(f"{directory}: its weights do not fit the model its config "
                                   f"describes: {e}") from e
     return model, dict(restored[MODEL_ITEM]), config
+
+
+# ---------------------------------------------------------------- training checkpoints
+
+TRAIN_ITEM = "train"  # optimizer state, step, rng, skipped-step counter (arrays)
+DATA_ITEM = "data_iter"  # the input pipeline's iterator state (JSON)
+HOST_ITEM = "host"  # scheduler state and the host loop's epoch accumulators (JSON)
+VAL_METRIC = "val_rmse"
+
+
+class TrainCheckpointManager:
+    """``<workdir>/checkpoints/<step>/``: the model-checkpoint items plus the training state.
+
+    Keeps the latest ``keep`` steps and the one with the lowest ``val_rmse`` (passed as
+    ``metrics`` at the end of each epoch). Writes are atomic (orbax renames a finished temporary
+    folder), so a kill at any moment leaves the previous checkpoints intact.
+    """
+
+    def __init__(self, directory: str | pathlib.Path, *, keep: int = 3):
+        from orbax.checkpoint import checkpoint_managers as cm
+
+        self.directory = pathlib.Path(directory).absolute()
+        policy = cm.AnyPreservationPolicy([
+            cm.LatestN(n=max(int(keep), 1)),
+            cm.BestN(get_metric_fn=lambda m: m[VAL_METRIC], reverse=True, n=1,
+                     keep_checkpoints_without_metrics=False),
+        ])
+        options = ocp.CheckpointManagerOptions(preservation_policy=policy,
+                                               enable_async_checkpointing=False, create=True)
+        self._manager = ocp.CheckpointManager(self.directory, options=options)
+
+    def latest_step(self) -> int | None:
+        return self._manager.latest_step()
+
+    def all_steps(self) -> list[int]:
+        return list(self._manager.all_steps())
+
+    def save(self, step: int, state: Any, config: Mapping[str, Any], data_state: Any,
+             host_state: Mapping[str, Any], metrics: Mapping[str, float] | None = None) -> None:
+        """Saves a ``train_lib.TrainState`` with the loop's host-side state, at ``step``."""
+        args = ocp.args.Composite(**{
+            MODEL_ITEM: ocp.args.StandardSave({"params": state.params,
+                                               "batch_stats": state.batch_stats}),
+            CONFIG_ITEM: ocp.args.JsonSave(_to_jsonable(dict(config))),
+            TRAIN_ITEM: ocp.args.StandardSave(_train_arrays(state)),
+            DATA_ITEM: ocp.args.JsonSave(_to_jsonable(data_state)),
+            HOST_ITEM: ocp.args.JsonSave(_to_jsonable(dict(host_state))),
+        })
+        self._manager.save(step, args=args, metrics=dict(metrics) if metrics else None,
+                           force=True)
+        self._manager.wait_until_finished()
+
+    def restore(self, step: int, state: Any) -> tuple[Any, Any, dict]:
+        """Restores into the structure (and shardings) of ``state``.
+
+        Returns (state, data_state, host_state).
+        """
+        def abstract(tree):
+            return jax.tree.map(ocp.utils.to_shape_dtype_struct, tree)
+
+        model_target = {"params": state.params, "batch_stats": state.batch_stats}
+        restored = self._manager.restore(step, args=ocp.args.Composite(**{
+            MODEL_ITEM: ocp.args.StandardRestore(abstract(model_target)),
+            TRAIN_ITEM: ocp.args.StandardRestore(abstract(_train_arrays(state))),
+            DATA_ITEM: ocp.args.JsonRestore(),
+            HOST_ITEM: ocp.args.JsonRestore(),
+        }))
+        model, train = restored[MODEL_ITEM], restored[TRAIN_ITEM]
+        state = state.replace(params=model["params"], batch_stats=model["batch_stats"],
+                              opt_state=train["opt_state"], step=train["step"],
+                              rng=train["rng"], skipped_steps=train["skipped_steps"])
+        return state, restored[DATA_ITEM], dict(restored[HOST_ITEM])
+
+    def close(self) -> None:
+        self._manager.close()
+
+
+def _train_arrays(state: Any) -> dict:
+    return {"opt_state": state.opt_state, "step": state.step, "rng": state.rng,
+            "skipped_steps": state.skipped_steps}

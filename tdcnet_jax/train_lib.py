@@ -31,8 +31,10 @@ class TrainState(train_state.TrainState):
     """flax TrainState plus BatchNorm statistics, the dropout rng and a skip counter.
 
     step: int32, number of updates applied (equal to optax's count, so ``lr_fn(step)`` is the
-    lr of the next update); skipped_steps: int32, number of batches whose loss or gradient was
-    non-finite and whose update was dropped; rng: uint32 (2,) key, split once per train step.
+    lr of the next update; a skipped batch advances neither, so each skip delays the epoch
+    milestones of the lr schedule by one step).
+    skipped_steps: int32, number of batches whose loss or gradient was non-finite and whose
+    update was dropped. rng: uint32 (2,) key, split once per train step.
     lr_fn: the optimizer's lr schedule (static), for logging; None if unknown.
     """
 

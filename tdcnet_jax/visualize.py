@@ -93,3 +93,112 @@ def write_png(path: str | os.PathLike, image: np.ndarray) -> pathlib.Path:
     if not cv2.imwrite(str(path), image):
         raise OSError(f"could not write {path}")
     return path
+
+
+# ------------------------------------------------------------------------- error-map figures
+
+TITLE_HEIGHT = 18  # pixels of the white band ``add_title`` puts above a picture
+ERROR_COLORMAP = "jet"  # relative error: blue = 0, red = the range's top (saturated beyond)
+
+
+def colorize_values(values: np.ndarray, valid: np.ndarray, vmin: float, vmax: float,
+                    colormap: str = ERROR_COLORMAP, background: np.ndarray | None = None,
+                    invalid_color: tuple[int, int, int] = INVALID_COLOR) -> np.ndarray:
+    """(H, W) values -> (H, W, 3) uint8 R, G, B picture, coloured only where ``valid``.
+
+    Unlike ``colorize_depth`` a value of 0 is a value (zero error), not a hole: validity comes
+    from ``valid`` (H, W) bool. Values map linearly from [vmin, vmax] (clipped) to ``colormap``.
+    Pixels outside ``valid`` show ``background`` (an (H, W, 3) uint8 picture, e.g. the RGB,
+    dimmed to a third and greyed so the colours stand out) or else ``invalid_color``.
+    """
+    values = np.asarray(values, np.float64)
+    valid = np.asarray(valid, bool)
+    if values.ndim != 2 or valid.shape != values.shape:
+        raise ValueError(f"colorize_values: values and valid must be (H, W) of one shape, got "
+                         f"{values.shape} and {valid.shape}")
+    if colormap not in COLORMAPS or COLORMAPS[colormap] is None:
+        raise ValueError(f"colorize_values: colormap {colormap!r}: expected one of "
+                         f"{sorted(k for k, v in COLORMAPS.items() if v is not None)}")
+    if not (np.isfinite(vmin) and np.isfinite(vmax) and vmax > vmin):
+        raise ValueError(f"colorize_values: range [{vmin}, {vmax}]: expected finite vmin < vmax")
+    valid = valid & np.isfinite(values)
+    level = np.clip((np.where(valid, values, vmin) - vmin) / (vmax - vmin), 0.0, 1.0)
+    rgb = cv2.applyColorMap(np.round(level * 255).astype(np.uint8), COLORMAPS[colormap])[..., ::-1]
+    if background is None:
+        outside = np.broadcast_to(np.asarray(invalid_color, np.uint8), rgb.shape)
+    else:
+        background = np.asarray(background)
+        if background.shape != rgb.shape or background.dtype != np.uint8:
+            raise ValueError(f"colorize_values: background must be {rgb.shape} uint8, got "
+                             f"{background.shape} {background.dtype}")
+        grey = background.astype(np.float32).mean(axis=-1, keepdims=True) / 3
+        outside = np.repeat(np.round(grey).astype(np.uint8), 3, axis=-1)
+    return np.where(valid[..., None], rgb, outside).astype(np.uint8)
+
+
+def add_title(image: np.ndarray, text: str, height: int = TITLE_HEIGHT) -> np.ndarray:
+    """(H, W, 3) uint8 -> (H + height, W, 3): a white band with ``text`` in black above it.
+
+    The font is shrunk until the text fits the width (it may become small on small pictures).
+    """
+    image = np.asarray(image, np.uint8)
+    if image.ndim != 3 or image.shape[-1] != 3:
+        raise ValueError(f"add_title: expected an (H, W, 3) picture, got {image.shape}")
+    w = image.shape[1]
+    band = np.full((height, w, 3), 255, np.uint8)
+    font, thickness = cv2.FONT_HERSHEY_SIMPLEX, 1
+    scale = 0.45
+    while scale > 0.2:
+        (tw, th), _ = cv2.getTextSize(text, font, scale, thickness)
+        if tw <= w - 4 and th <= height - 4:
+            break
+        scale -= 0.05
+    (tw, th), _ = cv2.getTextSize(text, font, scale, thickness)
+    cv2.putText(band, text, (2, (height + th) // 2), font, scale, (0, 0, 0), thickness,
+                cv2.LINE_AA)
+    return np.concatenate([band, image], axis=0)
+
+
+def relative_error(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray,
+                   min_depth: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """|pred - gt| / gt and where it is defined: (H, W) float32, (H, W) bool.
+
+    pred, gt: (H, W) metres; mask: (H, W) bool, the transparent objects. Defined on the
+    evaluation mask mask AND gt >= min_depth (metrics.MIN_DEPTH, the official rule).
+    """
+    pred, gt = np.asarray(pred, np.float32), np.asarray(gt, np.float32)
+    where = np.asarray(mask, bool) & (gt >= min_depth)
+    err = np.where(where, np.abs(pred - gt) / np.where(where, gt, 1.0), 0.0)
+    return err.astype(np.float32), where
+
+
+def error_map_figure(rgb: np.ndarray, depth: np.ndarray, pred: np.ndarray, gt: np.ndarray,
+                     mask: np.ndarray, depth_range: tuple[float, float],
+                     error_max: float = 0.10, titles: bool = True,
+                     colormap: str = "turbo") -> np.ndarray:
+    """The paper's figure row for one sample: RGB | raw depth | prediction | ground truth |
+    relative error |d - d*| / d* on the mask.
+
+    rgb: (H, W, 3) float32 in [0, 1] or uint8; depth, pred, gt: (H, W) metres (0 = missing);
+    mask: (H, W) bool, the transparent objects. The three depth panels share ``depth_range``
+    (metres; pass one range for every figure of a test set so they compare), the error panel
+    spans [0, error_max] (0.10 = the delta 1.10 threshold; larger errors saturate red) and
+    shows the dimmed RGB outside the mask. Returns (TITLE_HEIGHT + H, 5 W + 16, 3) uint8 with
+    titles, (H, 5 W + 16, 3) without.
+    """
+    rgb = np.asarray(rgb)
+    if rgb.dtype != np.uint8:
+        rgb = np.round(np.clip(np.asarray(rgb, np.float32), 0.0, 1.0) * 255).astype(np.uint8)
+    lo, hi = depth_range
+    err, where = relative_error(pred, gt, mask)
+    panels = [
+        ("RGB", rgb),
+        ("raw depth", colorize_depth(depth, lo, hi, colormap)),
+        ("prediction", colorize_depth(pred, lo, hi, colormap)),
+        (f"ground truth ({lo:.2f}-{hi:.2f} m)", colorize_depth(gt, lo, hi, colormap)),
+        (f"|d-d*|/d* (0-{100 * error_max:.0f}%)",
+         colorize_values(err, where, 0.0, error_max, ERROR_COLORMAP, background=rgb)),
+    ]
+    if titles:
+        panels = [(t, add_title(p, t)) for t, p in panels]
+    return side_by_side(*(p for _, p in panels))

@@ -10,6 +10,7 @@ import os
 import pathlib
 import subprocess
 import sys
+import tempfile
 import textwrap
 
 import jax
@@ -18,6 +19,13 @@ import pytest
 # RngBitGenerator keys compile several times faster than threefry on XLA:CPU, where parameter
 # initialization otherwise dominates the suite's compile time. Tests never depend on the stream.
 jax.config.update("jax_default_prng_impl", "rbg")
+
+# One persistent compilation cache for the whole session, shared with the subprocesses the tests
+# start: identical programs (the same tiny model in several tests) compile once.
+JAX_CACHE_DIR = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
+                                      tempfile.mkdtemp(prefix="tdcnet_test_jax_cache_"))
+jax.config.update("jax_compilation_cache_dir", JAX_CACHE_DIR)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 IN_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -49,6 +57,17 @@ def torch_module():
     except ImportError:
         _missing("torch is not installed (pip install torch==2.13.0)")
     return torch
+
+
+@pytest.fixture(scope="session")
+def synthetic_tfds(tmp_path_factory) -> pathlib.Path:
+    """A TFDS folder holding a small built-in synthetic dataset (8 scenes, seed 3: 12 train and
+    4 test examples), prepared once per session in a subprocess (generation forks workers)."""
+    data_dir = tmp_path_factory.mktemp("synthetic_tfds")
+    subprocess.run([sys.executable, "-m", "tdcnet_jax.data.prepare", "--dataset", "synthetic",
+                    "--data_dir", str(data_dir), "--num_scenes", "8", "--seed", "3"],
+                   check=True, capture_output=True, timeout=900, cwd=REPO_ROOT)
+    return data_dir
 
 
 def run_python(code: str, *, devices: int = 1, env: dict | None = None, timeout: int = 600,

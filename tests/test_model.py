@@ -28,15 +28,26 @@ def test_paired_group_conv_equals_grouped_convolution_of_the_channel_shuffle():
     a, b = jax.random.normal(key, (2, 2, 9, 11, 6))
     module = PairedGroupConv(7)
     variables = module.init(key, a, b)
-    ours = module.apply(variables, a, b)
-    # The official form: interleave [a_0, b_0, a_1, b_1, ...], reflect-pad, grouped conv.
-    shuffled = jnp.stack([a, b], axis=-1).reshape(*a.shape[:-1], 12)
-    padded = jnp.pad(shuffled, ((0, 0), (3, 3), (3, 3), (0, 0)), mode="reflect")
-    kernel = variables["params"]["kernel"]  # (7, 7, 2, C) = flax's grouped layout
-    ref = jax.lax.conv_general_dilated(padded, kernel, (1, 1), "VALID",
-                                       dimension_numbers=("NHWC", "HWIO", "NHWC"),
-                                       feature_group_count=6) + variables["params"]["bias"]
-    np.testing.assert_allclose(ours, ref, rtol=1e-5, atol=1e-5)
+
+    def official(params, a, b):
+        # The official form: interleave [a_0, b_0, a_1, b_1, ...], reflect-pad, grouped conv.
+        shuffled = jnp.stack([a, b], axis=-1).reshape(*a.shape[:-1], 12)
+        padded = jnp.pad(shuffled, ((0, 0), (3, 3), (3, 3), (0, 0)), mode="reflect")
+        return jax.lax.conv_general_dilated(padded, params["kernel"], (1, 1), "VALID",
+                                            dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                                            feature_group_count=6) + params["bias"]
+
+    def ours(params, a, b):
+        return module.apply({"params": params}, a, b)
+
+    params = variables["params"]  # kernel (7, 7, 2, C) = flax's grouped layout
+    np.testing.assert_allclose(ours(params, a, b), official(params, a, b), rtol=1e-5, atol=1e-5)
+    # The hand-written backward pass against autodiff of the grouped convolution.
+    weights = jax.random.normal(jax.random.PRNGKey(9), (2, 9, 11, 6))
+    grads = [jax.grad(lambda p, a, b, f=f: jnp.sum(f(p, a, b) * weights), argnums=(0, 1, 2))(
+        params, a, b) for f in (ours, official)]
+    for g_ours, g_ref in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1]), strict=True):
+        np.testing.assert_allclose(g_ours, g_ref, rtol=1e-4, atol=1e-4)
 
 
 def test_conv_transpose_2x2_equals_flax_conv_transpose():

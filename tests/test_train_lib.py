@@ -247,7 +247,9 @@ def test_one_and_four_devices_agree(setup, four_devices):
     np.testing.assert_allclose(float(four["mae"]), float(sums1["mae"]), rtol=1e-4)
     assert len(leaves1) == len([k for k in four.files if k.startswith("leaf_")])
     for i, x in enumerate(leaves1):
-        # atol 1e-5 = 1 % of the lr: Adam turns rounding noise in near-zero gradients into
-        # ~1e-6 moves, while any real disagreement moves a parameter by ~lr.
-        np.testing.assert_allclose(four[f"leaf_{i}"], x, rtol=1e-4, atol=1e-5,
+        # atol 5e-5 = 5 % of the lr. Parameters whose gradient is exactly zero in exact
+        # arithmetic (the attention key bias: softmax ignores a per-query constant) get
+        # rounding-noise gradients, which Adam turns into ~5e-6 moves of either sign; any real
+        # disagreement moves a parameter by ~lr.
+        np.testing.assert_allclose(four[f"leaf_{i}"], x, rtol=1e-4, atol=5e-5,
                                    err_msg=f"leaf {i}")

@@ -111,13 +111,7 @@ class Conv2d(nn.Module):
         return (y, bias) if return_bias else y + bias.astype(self.dtype)
 
 
-def shifted_depthwise_conv(inputs: list[jax.Array], kernel: jax.Array) -> jax.Array:
-    """Sum over inputs t of a depthwise VALID conv of ``inputs[t]`` with ``kernel[:, :, t]``.
-
-    inputs: T arrays (B, H + k - 1, W + k - 1, C) (already padded); kernel: (k, k, T, C).
-    Returns (B, H, W, C). Written as k*k shifted slices so XLA fuses it into one loop and its
-    kernel gradient is a plain reduction (fast on CPU, unlike ``feature_group_count``).
-    """
+def _shifted_sum(inputs, kernel: jax.Array) -> jax.Array:
     k = kernel.shape[0]
     b, hp, wp, c = inputs[0].shape
     h, w = hp - k + 1, wp - k + 1
@@ -127,6 +121,44 @@ def shifted_depthwise_conv(inputs: list[jax.Array], kernel: jax.Array) -> jax.Ar
             for dx in range(k):
                 out = out + x[:, dy:dy + h, dx:dx + w, :] * kernel[dy, dx, t]
     return out
+
+
+@jax.custom_vjp
+def shifted_depthwise_conv(inputs: tuple[jax.Array, ...], kernel: jax.Array) -> jax.Array:
+    """Sum over inputs t of a depthwise VALID conv of ``inputs[t]`` with ``kernel[:, :, t]``.
+
+    inputs: T arrays (B, H + k - 1, W + k - 1, C) (already padded); kernel: (k, k, T, C).
+    Returns (B, H, W, C). Written as k*k shifted slices, which XLA fuses into one loop, with a
+    hand-written backward pass: the input gradient is the same shifted sum over the zero-padded
+    output gradient with the flipped kernel, the kernel gradient k*k*T reductions. (Autodiff of
+    the slices would pad the gradient once per tap; ``feature_group_count`` convolutions have a
+    pathologically slow kernel gradient on XLA:CPU.)
+    """
+    return _shifted_sum(inputs, kernel)
+
+
+def _shifted_fwd(inputs, kernel):
+    return _shifted_sum(inputs, kernel), (inputs, kernel)
+
+
+def _shifted_bwd(residuals, g):
+    inputs, kernel = residuals
+    k = kernel.shape[0]
+    h, w = g.shape[1:3]
+    g_padded = jnp.pad(g, ((0, 0), (k - 1, k - 1), (k - 1, k - 1), (0, 0)))
+    flipped = kernel[::-1, ::-1]
+    d_inputs = tuple(_shifted_sum((g_padded,), flipped[:, :, t:t + 1]).astype(x.dtype)
+                     for t, x in enumerate(inputs))
+    d_kernel = jnp.stack([
+        jnp.stack([
+            jnp.stack([jnp.sum(x[:, dy:dy + h, dx:dx + w, :] * g, axis=(0, 1, 2))
+                       for x in inputs])
+            for dx in range(k)])
+        for dy in range(k)])
+    return d_inputs, d_kernel.astype(kernel.dtype)
+
+
+shifted_depthwise_conv.defvjp(_shifted_fwd, _shifted_bwd)
 
 
 class PairedGroupConv(nn.Module):
@@ -157,7 +189,7 @@ class PairedGroupConv(nn.Module):
             padded = [reflect_pad(a, pad), reflect_pad(b, pad)]
         else:
             padded = [jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0))) for x in (a, b)]
-        padded = [x.astype(self.dtype) for x in padded]
+        padded = tuple(x.astype(self.dtype) for x in padded)
         out = shifted_depthwise_conv(padded, kernel.astype(self.dtype))
         return out + bias.astype(self.dtype)
 

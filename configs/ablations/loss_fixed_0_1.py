@@ -1,0 +1,20 @@
+"""Ablation table "loss function (TransCG)",
+row "L_d + 0.1 L_smooth (fixed weight)".
+Paper: RMSE 0.013, REL 0.018, MAE 0.008, d1.05 91.24, d1.10 97.78, d1.25 99.81.
+
+    python train.py --config configs/ablations/loss_fixed_0_1.py \\
+        --workdir runs/ablations/loss_fixed_0_1 \\
+        --config.data.manual_dir.transcg=...
+
+Starts from configs/transcg.py (its data, recipe and test sets) and changes only what the row
+varies.
+"""
+
+from configs import transcg
+
+
+def get_config():
+    config = transcg.get_config()
+    config.loss.alpha = 0.1
+    config.loss.beta_mode = "fixed"
+    return config

@@ -1,0 +1,233 @@
+"""evaluate.py end to end on a tiny synthetic test split (10 scenes: 4 test images), and its
+wrong-use messages.
+
+Truths used: the model applied directly (``model.apply``) to the pipeline's batches and
+``metrics.compute_metrics`` on them concatenated; OpenCV's ``cv2.inpaint`` called directly; the
+checkpoint config's image size as the shape of what the pipeline yields and of the pictures.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import cv2
+import jax
+import ml_collections
+import numpy as np
+import pytest
+from conftest import REPO_ROOT
+from test_predict import random_variables
+
+from configs import default
+from tdcnet_jax import checkpointing, convert, evaluation, metrics, visualize
+from tdcnet_jax.data import pipeline
+from tdcnet_jax.models import TDCNet
+
+SPLIT = "synthetic_transparent:test"
+TINY_HW = (48, 64)
+CONFIG_FILE = '''
+from configs import default
+
+
+def get_config():
+    config = default.get_config()
+    config.data.data_dir = {data_dir!r}
+    config.data.num_workers = 0
+    config.data.eval = "{split}"
+    config.data.synthetic.num_scenes = 10
+    config.data.synthetic.seed = 0
+    config.eval_batch_size = 3
+    return config
+'''
+
+
+def run_cli(*args: str) -> subprocess.CompletedProcess:
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    return subprocess.run([sys.executable, "evaluate.py", *map(str, args)], cwd=REPO_ROOT,
+                          env=env, capture_output=True, text=True, timeout=600)
+
+
+def one_error_line(proc: subprocess.CompletedProcess) -> str:
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("error: ")
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory) -> dict:
+    root = tmp_path_factory.mktemp("evaluate_cli")
+    config = root / "eval_config.py"
+    config.write_text(CONFIG_FILE.format(data_dir=str(root / "tfds"), split=SPLIT))
+    return {"root": root, "data_dir": root / "tfds", "config": config}
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(env) -> pathlib.Path:
+    model = TDCNet(embed_dim=8, depths=(1, 1, 1, 1), num_heads=(1, 1, 1, 1), window_size=4,
+                   decoder_features=16, stem_features=8, resnet_blocks=(1, 1, 1, 1))
+    config = {"model": checkpointing.model_config_dict(model),
+              "data": {"image_size": list(TINY_HW), "depth_min": 0.0, "depth_max": 10.0,
+                       "depth_norm": 1.0, "eval": SPLIT},
+              "eval_batch_size": 3}
+    return checkpointing.save_model(env["root"] / "tiny", random_variables(model, 1), config)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(env, tiny_ckpt):
+    """The first run: the synthetic data set is not there yet and gets prepared."""
+    assert not env["data_dir"].exists()
+    out = env["root"] / "tiny_out"
+    proc = run_cli("--ckpt", tiny_ckpt, "--config", env["config"], "--num_pictures", 2,
+                   "--out", out)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return proc, out
+
+
+@pytest.fixture(scope="module")
+def official_ckpt(env, ref_cases_dir) -> pathlib.Path:
+    state_dict = dict(np.load(ref_cases_dir / "seed1_96x128_b2" / "state_dict.npz"))
+    variables = convert.from_torch_state_dict(state_dict)
+    return checkpointing.save_model(env["root"] / "official", variables,
+                                    convert.official_config())
+
+
+def local_data_config(env) -> ml_collections.ConfigDict:
+    """configs/default.py data pointed at the test data set, read in this process."""
+    data = default.get_config().data
+    data.data_dir = str(env["data_dir"])
+    data.num_workers = 0
+    return data
+
+
+def pipeline_arrays(data_config, spec: str, image_size) -> dict[str, np.ndarray]:
+    data = ml_collections.ConfigDict(data_config.to_dict())
+    data.image_size = tuple(image_size)
+    batch = next(iter(pipeline.make_eval_loader(data, spec, 64)))
+    keep = batch["valid"]
+    return {k: np.asarray(batch[k])[keep] for k in ("rgb", "depth", "depth_gt", "mask")}
+
+
+def cv2_inpainted(depth, mask):
+    out = []
+    for d, m in zip(depth, mask):
+        hole = (d <= 0) | m
+        filled = cv2.inpaint(np.where(hole, 0, d).astype(np.float32), hole.astype(np.uint8), 5,
+                             cv2.INPAINT_NS)
+        out.append(np.where(hole, filled, d))
+    return np.stack(out)
+
+
+def assert_metrics_close(got: dict, want: dict, rtol=2e-6, atol=1e-6):
+    assert set(got) == set(metrics.METRIC_NAMES)
+    for name in metrics.METRIC_NAMES:
+        np.testing.assert_allclose(got[name], float(want[name]), rtol=rtol, atol=atol,
+                                   err_msg=name)
+
+
+def test_tiny_checkpoint_end_to_end(env, tiny_ckpt, tiny_run):
+    proc, out = tiny_run
+    # Prepared on first use, with the config's generator settings.
+    assert (env["data_dir"] / "synthetic_transparent" / "resized").is_dir()
+    assert f"{SPLIT} (4 images)" in proc.stdout
+    assert proc.stdout.count("inpainted raw depth") == 1
+
+    results = json.loads((out / "results.json").read_text())
+    assert results["checkpoint"] == str(tiny_ckpt) and results["step"] is None
+    assert results["protocol"] == "official" and results["image_size"] == list(TINY_HW)
+    assert set(results[SPLIT]) == set(evaluation.METHODS) | {"num_images"}
+    assert results[SPLIT]["num_images"] == 4
+
+    # Independent truth: the pipeline at the checkpoint's image size, the model applied
+    # directly, the metrics of the four images at once.
+    arrays = pipeline_arrays(local_data_config(env), SPLIT, TINY_HW)
+    assert arrays["depth"].shape == (4, *TINY_HW)  # the pipeline honours data.image_size
+    model, variables, _ = checkpointing.load(tiny_ckpt)
+    pred = jax.jit(lambda v, r, d: model.apply(v, r, d, train=False))(
+        variables, arrays["rgb"], arrays["depth"])
+    gt, mask = arrays["depth_gt"], arrays["mask"]
+    assert_metrics_close(results[SPLIT]["model"], metrics.compute_metrics(pred, gt, mask),
+                         rtol=1e-5)
+    assert_metrics_close(results[SPLIT]["raw_depth"],
+                         metrics.compute_metrics(arrays["depth"], gt, mask))
+    assert_metrics_close(results[SPLIT]["inpainted_raw_depth"], metrics.compute_metrics(
+        cv2_inpainted(arrays["depth"], mask), gt, mask))
+
+    pictures = sorted((out / "pictures" / "synthetic_transparent_test").iterdir())
+    assert [p.name[:4] for p in pictures] == ["000_", "001_"]
+    for p in pictures:
+        assert cv2.imread(str(p)).shape == (visualize.TITLE_HEIGHT + TINY_HW[0],
+                                            5 * TINY_HW[1] + 16, 3)
+
+
+def test_converted_official_checkpoint_end_to_end(env, tiny_run, official_ckpt):
+    split = "synthetic_transparent:test[:2]"  # two images through the full model at 240x320
+    proc = run_cli("--ckpt", official_ckpt, "--config", env["config"], "--split", split,
+                   "--batch_size", 2, "--num_pictures", 1, "--protocol", "full")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert f"{split} (2 images)" in proc.stdout
+    out = official_ckpt.with_name("official_eval")  # the default: beside the checkpoint
+    results = json.loads((out / "results.json").read_text())
+    assert results["image_size"] == [240, 320] and list(results)[-1] == split
+    assert results["protocol"] == "full"
+    model = results[split]["model"]
+    assert all(np.isfinite(v) for v in model.values()) and model["rmse"] > 0
+    arrays = pipeline_arrays(local_data_config(env), split, (240, 320))
+    assert_metrics_close(results[split]["raw_depth"], metrics.compute_metrics(
+        arrays["depth"], arrays["depth_gt"], arrays["mask"], protocol="full"))
+    (picture,) = (out / "pictures").rglob("*.png")
+    assert cv2.imread(str(picture)).shape == (visualize.TITLE_HEIGHT + 240, 5 * 320 + 16, 3)
+
+
+# ------------------------------------------------------------------------------- wrong use
+
+
+def test_flag_errors_are_one_line(env):
+    assert "--ckpt is required" in one_error_line(run_cli())
+    assert "--protocol=foo" in one_error_line(run_cli("--ckpt", "x", "--protocol", "foo"))
+    line = one_error_line(run_cli("--ckpt", "x", "--config", env["root"] / "missing.py"))
+    assert "Failed loading config file" in line and "missing.py" in line
+
+
+def test_missing_and_foreign_checkpoints(env):
+    assert "does not exist" in one_error_line(run_cli("--ckpt", env["root"] / "nothing"))
+    foreign = env["root"] / "foreign"
+    (foreign / "model").mkdir(parents=True)
+    (foreign / "notes.txt").write_text("not a checkpoint")
+    assert "is not a tdcnet_jax checkpoint" in one_error_line(run_cli("--ckpt", foreign))
+
+
+def test_converted_checkpoint_needs_split_or_config(official_ckpt):
+    line = one_error_line(run_cli("--ckpt", official_ckpt))
+    assert "names no test sets" in line and "--split" in line
+
+
+def test_dataset_not_prepared_names_where_to_download(env, tiny_ckpt):
+    line = one_error_line(run_cli("--ckpt", tiny_ckpt, "--config", env["config"],
+                                  "--split", "transcg:test"))
+    assert "transcg/resized is not prepared" in line and "https://graspnet.net/transcg" in line
+
+
+def test_bad_split_names(env, tiny_ckpt, tiny_run):
+    line = one_error_line(run_cli("--ckpt", tiny_ckpt, "--config", env["config"],
+                                  "--split", "synthetic_transparent:val"))
+    assert "has splits ['test', 'train']" in line
+    data = local_data_config(env)
+    for split, message in (("synthetic_transparent", "expected 'name:split'"),
+                           ("nope:test", "unknown dataset 'nope'"), (" , ", "no test set")):
+        with pytest.raises(evaluation.EvaluationError, match=message):
+            evaluation.evaluate_checkpoint(tiny_ckpt, data, splits=split)
+
+
+def test_checkpoint_config_without_data_fields(env, tiny_ckpt):
+    bare = checkpointing.load_config(tiny_ckpt)
+    bare["data"] = {"eval": SPLIT}
+    model, variables, _ = checkpointing.load(tiny_ckpt)
+    path = checkpointing.save_model(env["root"] / "bare", variables, bare)
+    with pytest.raises(evaluation.EvaluationError, match="no data.image_size"):
+        evaluation.evaluate_checkpoint(path, local_data_config(env))

@@ -1,0 +1,454 @@
+"""tdcnet_jax.evaluation: metrics over loaders, the two baselines, table, results.json, pictures.
+
+Truths used: ``metrics.compute_metrics`` on the whole data set concatenated (one call, no
+batching, no padding), OpenCV's ``cv2.inpaint`` called directly, hand-computed metrics of tiny
+frames, a linear ramp for the inpainting, OpenCV's colormap ends for the error panel, and the
+host-numpy result for sharded global arrays on 2 CPU devices.
+"""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import pytest
+from conftest import REPO_ROOT, run_python
+
+from tdcnet_jax import evaluation, metrics, visualize
+from tdcnet_jax.data import files
+
+H, W = 30, 40
+N = 7
+
+
+def make_data(n: int = N, seed: int = 0) -> dict[str, np.ndarray]:
+    """n frames: a tilted table, raised blobs (the transparent objects) with holes and wrong
+    raw depth over them, a few GT holes inside the mask; image 2 has an empty mask."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[:H, :W]
+    data = {k: [] for k in ("rgb", "depth", "depth_gt", "mask")}
+    for i in range(n):
+        table = 0.6 + 0.004 * yy + rng.uniform(-0.002, 0.002) * xx
+        mask = np.zeros((H, W), bool)
+        if i != 2:
+            for _ in range(2):
+                r, c = rng.integers(3, H - 10), rng.integers(3, W - 12)
+                mask[r:r + rng.integers(4, 9), c:c + rng.integers(4, 11)] = True
+        gt = np.where(mask, table - rng.uniform(0.05, 0.15), table).astype(np.float32)
+        gt[mask & (rng.random((H, W)) < 0.05)] = 0.0  # missing GT inside the mask
+        raw = gt + rng.normal(0, 0.003, (H, W))
+        raw = np.where(mask, table, raw)  # the sensor sees the table through the glass
+        raw[mask & (rng.random((H, W)) < 0.5)] = 0.0  # and holes
+        raw[rng.random((H, W)) < 0.02] = 0.0
+        data["rgb"].append(rng.random((H, W, 3)))
+        data["depth"].append(raw)
+        data["depth_gt"].append(gt)
+        data["mask"].append(mask)
+    out = {k: np.stack(v).astype(np.float32) for k, v in data.items()}
+    out["mask"] = out["mask"].astype(bool)
+    return out
+
+
+def batches(data: dict, batch_size: int, with_ids: bool = False):
+    """The eval pipeline's batching: stored order, the last batch padded to full size. The
+    padding here is garbage with masks on (the pipeline's is copies with masks off), so any
+    leak of a padded row into the metrics shows."""
+    n = len(data["depth"])
+    rng = np.random.default_rng(99)
+    for start in range(0, n, batch_size):
+        rows = {k: v[start:start + batch_size] for k, v in data.items()}
+        pad = batch_size - len(rows["depth"])
+        valid = np.r_[np.ones(len(rows["depth"]), bool), np.zeros(pad, bool)]
+        if pad:
+            rows = {k: np.concatenate([v, (rng.random((pad,) + v.shape[1:]) * 3).astype(v.dtype)
+                                       if v.dtype != bool else np.ones((pad,) + v.shape[1:],
+                                                                       bool)])
+                    for k, v in rows.items()}
+        batch = {**rows, "valid": valid}
+        if with_ids:
+            ids = [f"toy:test/{start + i}" if valid[i] else "" for i in range(batch_size)]
+            yield batch, ids
+        else:
+            yield batch
+
+
+def predict_fn(batch):
+    """A known 'model': a function of the batch alone."""
+    return jnp.asarray(batch["depth_gt"]) * 1.03 + 0.02 * jnp.asarray(batch["rgb"][..., 0])
+
+
+def cv2_inpainted(depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    out = []
+    for d, m in zip(depth, mask):
+        hole = (d <= 0) | m
+        filled = cv2.inpaint(np.where(hole, 0, d).astype(np.float32), hole.astype(np.uint8), 5,
+                             cv2.INPAINT_NS)
+        out.append(np.where(hole, filled, d))
+    return np.stack(out)
+
+
+def as_floats(tree):
+    return {k: float(v) for k, v in tree.items()}
+
+
+@pytest.fixture(scope="module")
+def data():
+    return make_data()
+
+
+@pytest.mark.parametrize("protocol", ["official", "full"])
+def test_metrics_match_the_concatenated_data_for_any_batch_size(data, protocol):
+    pred = np.asarray(predict_fn(data))
+    truth = {
+        "model": as_floats(metrics.compute_metrics(pred, data["depth_gt"], data["mask"],
+                                                   protocol=protocol)),
+        "raw_depth": as_floats(metrics.compute_metrics(data["depth"], data["depth_gt"],
+                                                       data["mask"], protocol=protocol)),
+        "inpainted_raw_depth": as_floats(metrics.compute_metrics(
+            cv2_inpainted(data["depth"], data["mask"]), data["depth_gt"], data["mask"],
+            protocol=protocol)),
+    }
+    by_size = {}
+    for batch_size in (1, 3, N, N + 1):
+        by_size[batch_size] = evaluation.evaluate(predict_fn, batches(data, batch_size),
+                                                  protocol=protocol)
+    for batch_size, result in by_size.items():
+        assert set(result) == set(evaluation.METHODS)
+        for method in evaluation.METHODS:
+            assert set(result[method]) == set(metrics.METRIC_NAMES)
+            for name in metrics.METRIC_NAMES:
+                np.testing.assert_allclose(result[method][name], truth[method][name], rtol=2e-6,
+                                           atol=1e-7, err_msg=f"{batch_size} {method} {name}")
+                # Bit-identical across batch sizes (one image at a time, float64 sums in order).
+                assert result[method][name] == by_size[1][method][name], (batch_size, method,
+                                                                          name)
+    # The three methods really differ (the baselines are not the model).
+    assert by_size[1]["raw_depth"]["rmse"] > by_size[1]["inpainted_raw_depth"]["rmse"]
+    assert by_size[1]["model"]["rmse"] < by_size[1]["inpainted_raw_depth"]["rmse"]
+
+
+def test_depth_norm_reports_metres(data):
+    norm = 2.0
+    scaled = {**data, "depth": data["depth"] / norm, "depth_gt": data["depth_gt"] / norm}
+    plain = evaluation.evaluate(predict_fn, batches(data, 3))
+    # The same model in normalized units: it sees metres / norm and answers in them.
+    normed = evaluation.evaluate(
+        lambda b: predict_fn({**b, "depth_gt": b["depth_gt"] * norm}) / norm,
+        batches(scaled, 3), depth_norm=norm)
+    for method in evaluation.METHODS:
+        for name in metrics.METRIC_NAMES:
+            np.testing.assert_allclose(normed[method][name], plain[method][name], rtol=1e-5,
+                                       atol=1e-6, err_msg=f"{method} {name}")
+
+
+def test_baselines_by_hand():
+    """Two 8 x 8 frames (GT 1 m; a 4 x 4 mask; raw 0 on its left half, 1.08 m on its right
+    half, 1 m elsewhere) and a frame with an empty mask, in batches of 2 (one padded row)."""
+    gt = np.ones((3, 8, 8), np.float32)
+    mask = np.zeros((3, 8, 8), bool)
+    mask[:2, 2:6, 2:6] = True
+    raw = np.ones((3, 8, 8), np.float32)
+    raw[:2, 2:6, 2:4] = 0.0
+    raw[:2, 2:6, 4:6] = 1.08
+    data = {"rgb": np.zeros((3, 8, 8, 3), np.float32), "depth": raw, "depth_gt": gt,
+            "mask": mask}
+    out = evaluation.evaluate(lambda b: jnp.asarray(b["depth_gt"]), batches(data, 2),
+                              protocol="full")
+    # Per masked frame: 8 pixels off by 1 m (p = 0 fails every delta), 8 by 0.08 m (ratio
+    # 1.08). The empty-mask frame scores 0 everywhere and counts: averages over 3 frames.
+    raw_frame = {"mse": (8 * 1.0 + 8 * 0.0064) / 16, "mae": (8 * 1.0 + 8 * 0.08) / 16,
+                 "delta_1.05": 0.0, "delta_1.10": 50.0, "delta_1.25": 50.0}
+    raw_frame["rmse"] = np.sqrt(raw_frame["mse"])
+    raw_frame["rel"] = raw_frame["mae"]
+    for name, value in raw_frame.items():
+        np.testing.assert_allclose(out["raw_depth"][name], 2 * value / 3, rtol=1e-6,
+                                   err_msg=name)
+    # Inpainting a flat 1 m frame gives 1 m: no error, every delta passed on the masked frames.
+    for name in ("mse", "rmse", "rel", "mae"):
+        assert out["inpainted_raw_depth"][name] == pytest.approx(0.0, abs=1e-6)
+        assert out["model"][name] == pytest.approx(0.0, abs=1e-7)
+    for name in ("delta_1.05", "delta_1.10", "delta_1.25"):
+        np.testing.assert_allclose(out["inpainted_raw_depth"][name], 200 / 3, rtol=1e-6)
+        np.testing.assert_allclose(out["model"][name], 200 / 3, rtol=1e-6)
+
+
+def test_no_valid_image_is_an_error():
+    data = make_data(1)
+    batch = next(batches(data, 1))
+    batch["valid"] = np.zeros(1, bool)
+    with pytest.raises(ValueError, match="no valid image"):
+        evaluation.evaluate(predict_fn, [batch])
+
+
+def test_predict_fn_of_the_wrong_shape_is_named(data):
+    with pytest.raises(ValueError, match=r"predict_fn returned shape \(3, 30, 40, 1\)"):
+        evaluation.evaluate(lambda b: jnp.asarray(b["depth_gt"])[..., None], batches(data, 3))
+
+
+# ------------------------------------------------------------------------------- inpainting
+
+
+def test_inpainting_fills_a_ramp_close_to_the_ramp():
+    yy, xx = np.mgrid[:48, :64]
+    ramp = (0.5 + 0.01 * xx + 0.005 * yy).astype(np.float32)
+    hole = np.zeros((48, 64), bool)
+    hole[20:28, 24:34] = True  # a transparent object: raw depth there is not trusted
+    depth = ramp.copy()
+    depth[hole] = 2.5  # a wrong reading inside the mask
+    depth[5, 5] = depth[40, 50] = 0.0  # sensor holes outside it
+    out = evaluation.inpaint_depth(depth, hole)
+    filled = hole.copy()
+    filled[5, 5] = filled[40, 50] = True
+    err = np.abs(out - ramp)[filled]
+    assert err.max() < 0.025 and err.mean() < 0.01  # the ramp spans 0.125 m over the hole
+    np.testing.assert_array_equal(out[~filled], depth[~filled])  # the rest is untouched
+    assert out.dtype == np.float32
+
+
+def test_inpainted_values_stay_within_the_valid_neighbours():
+    rng = np.random.default_rng(3)
+    field = cv2.GaussianBlur(rng.random((60, 80)).astype(np.float32), (0, 0), 6)
+    depth = (0.4 + 0.4 * (field - field.min()) / np.ptp(field)).astype(np.float32)
+    mask = np.zeros((60, 80), bool)
+    mask[10:35, 15:45] = True
+    mask[40:55, 50:75] = True
+    depth[rng.random((60, 80)) < 0.1] = 0.0
+    out = evaluation.inpaint_depth(depth, mask)
+    hole = mask | (depth == 0)
+    valid = depth[~hole]
+    assert valid.min() - 1e-6 <= out[hole].min() and out[hole].max() <= valid.max() + 1e-6
+    np.testing.assert_array_equal(out[~hole], depth[~hole])
+
+
+def test_inpainting_edge_cases():
+    depth = np.full((6, 7), 0.8, np.float32)
+    np.testing.assert_array_equal(evaluation.inpaint_depth(depth, np.zeros((6, 7), bool)), depth)
+    np.testing.assert_array_equal(evaluation.inpaint_depth(depth, np.ones((6, 7), bool)),
+                                  np.zeros((6, 7), np.float32))
+    depth[2, 3] = np.nan
+    assert evaluation.inpaint_depth(depth)[2, 3] == pytest.approx(0.8, abs=1e-6)
+    with pytest.raises(ValueError, match=r"mask \(6, 6\) does not match depth \(6, 7\)"):
+        evaluation.inpaint_depth(depth, np.zeros((6, 6), bool))
+    # Padding rows are copied, not inpainted.
+    batch = np.stack([depth, np.zeros((6, 7), np.float32)])
+    out = evaluation.inpaint_batch(batch, np.zeros((2, 6, 7), bool), np.array([True, False]))
+    np.testing.assert_array_equal(out[1], 0.0)
+
+
+# --------------------------------------------------------------------- table and results.json
+
+
+def fake_results():
+    row = {"mse": 0.000144, "rmse": 0.012, "rel": 0.017, "mae": 0.008, "delta_1.05": 92.25,
+           "delta_1.10": 97.86, "delta_1.25": 99.84}
+    raw = {k: v * 3 for k, v in row.items()}
+    inpainted = {k: v * 2 for k, v in row.items()}
+    split = {"model": row, "raw_depth": raw, "inpainted_raw_depth": inpainted, "num_images": 5}
+    other = {"model": raw, "raw_depth": raw, "inpainted_raw_depth": raw}
+    return {"transcg:test": split, "cleargrasp:real_test": other}
+
+
+def test_format_table_prints_the_papers_columns_per_split():
+    table = evaluation.format_table(fake_results())
+    blocks = table.split("\n\n")
+    assert len(blocks) == 2
+    lines = blocks[0].splitlines()
+    assert lines[0] == "transcg:test (5 images)"
+    assert lines[1].split() == ["RMSE", "REL", "MAE", "d1.05", "d1.10", "d1.25"]
+    assert lines[2].startswith("TDCNet ") and lines[3].startswith("raw depth ")
+    assert lines[4].startswith("inpainted raw depth ")
+    assert [float(v) for v in lines[2].split()[-6:]] == [0.012, 0.017, 0.008, 92.25, 97.86,
+                                                        99.84]
+    assert [float(v) for v in lines[3].split()[-6:]] == pytest.approx(
+        [0.036, 0.051, 0.024, 276.75, 293.58, 299.52])
+    assert blocks[1].splitlines()[0] == "cleargrasp:real_test"
+    # A results.json dict prints the same (its metadata fields are skipped).
+    as_json = evaluation.results_dict(fake_results(), checkpoint="/c", step=3)
+    assert evaluation.format_table(as_json) == table
+    with pytest.raises(ValueError, match="no test-set results"):
+        evaluation.format_table({"protocol": "official"})
+
+
+def test_results_json_structure(tmp_path):
+    path = evaluation.write_results(tmp_path / "sub" / "results.json", fake_results(),
+                                    checkpoint=tmp_path / "ckpt", step=np.int64(1200),
+                                    protocol="official", selected_by="val",
+                                    image_size=(240, 320))
+    content = json.loads(path.read_text())
+    assert content["checkpoint"] == str(tmp_path / "ckpt")
+    assert content["step"] == 1200 and content["protocol"] == "official"
+    assert content["selected_by"] == "val" and content["image_size"] == [240, 320]
+    for split in ("transcg:test", "cleargrasp:real_test"):
+        for method in evaluation.METHODS:
+            assert set(content[split][method]) == set(metrics.METRIC_NAMES)
+    assert content["transcg:test"]["model"]["rmse"] == 0.012
+    assert content["transcg:test"]["num_images"] == 5
+    # The metadata may also come as one dict (the trainer's call).
+    again = json.loads(evaluation.write_results(
+        tmp_path / "r2.json", fake_results(), {"checkpoint": "/c", "step": 5,
+                                               "selected_by": "test set transcg:test"}).read_text())
+    assert again["step"] == 5 and again["selected_by"] == "test set transcg:test"
+    assert again["protocol"] == "official" and again["transcg:test"] == content["transcg:test"]
+    with pytest.raises(ValueError, match="clashes with a metadata field"):
+        evaluation.results_dict({"step": fake_results()["transcg:test"]})
+
+
+def test_parse_eval_specs():
+    assert evaluation.parse_eval_specs(" transcg:test , cleargrasp:real_test+cleargrasp:x ") == [
+        "transcg:test", "cleargrasp:real_test+cleargrasp:x"]
+    for bad, message in (("", "no test set"), ("transcg", "expected 'name:split'"),
+                         ("a:b,a:b", "appears twice")):
+        with pytest.raises(ValueError, match=message):
+            evaluation.parse_eval_specs(bad)
+
+
+def test_eval_data_config_takes_the_model_fields_from_the_checkpoint():
+    data = ml_collections.ConfigDict({"image_size": (240, 320), "depth_min": 0.0,
+                                      "depth_max": 10.0, "depth_norm": 1.0,
+                                      "data_dir": "/somewhere", "num_workers": 2})
+    data.lock()
+    ckpt = {"data": {"image_size": [48, 64], "depth_min": 0.1, "depth_max": 2, "eval": "x:y"}}
+    out = evaluation.eval_data_config(data, ckpt)
+    assert out.image_size == (48, 64) and out.depth_min == 0.1 and out.depth_max == 2.0
+    assert out.depth_norm == 1.0 and out.data_dir == "/somewhere" and out.num_workers == 2
+    with pytest.raises(evaluation.EvaluationError, match="no data.depth_min, data.depth_max"):
+        evaluation.eval_data_config(data, {"data": {"image_size": [48, 64]}}, "ckpt")
+
+
+def test_real_dataset_not_prepared_names_where_to_download(tmp_path):
+    data = ml_collections.ConfigDict({"data_dir": str(tmp_path / "tfds"), "store_resized": True,
+                                      "manual_dir": {"transcg": ""}})
+    with pytest.raises(evaluation.EvaluationError) as e:
+        evaluation.ensure_prepared(data, ["transcg:test"])
+    assert "https://graspnet.net/transcg" in str(e.value)
+    assert "--config.data.manual_dir.transcg=DIR" in str(e.value)
+    # With a manual_dir lacking the download: the data layer's message, kept to one line.
+    (tmp_path / "empty").mkdir()
+    data.manual_dir.transcg = str(tmp_path / "empty")
+    with pytest.raises(files.DatasetNotFoundError) as e:
+        evaluation.ensure_prepared(data, ["transcg:test"])
+    line = evaluation.one_line(e.value)
+    assert "\n" not in line and "metadata.json" in line and "https://graspnet.net" in line
+    with pytest.raises(ValueError, match="unknown dataset 'nope'"):
+        evaluation.ensure_prepared(data, ["nope:test"])
+
+
+# --------------------------------------------------------------------------------- pictures
+
+
+def test_visualize_relative_error_and_colours():
+    gt = np.array([[1.0, 2.0, 0.005, 1.0]], np.float32)
+    pred = np.array([[1.1, 1.0, 1.0, 3.0]], np.float32)
+    mask = np.array([[True, True, True, False]])
+    err, where = visualize.relative_error(pred, gt, mask)
+    np.testing.assert_allclose(err, [[0.1, 0.5, 0.0, 0.0]], rtol=1e-6)
+    np.testing.assert_array_equal(where, [[True, True, False, False]])  # GT < 1 cm left out
+    jet = cv2.applyColorMap(np.array([[0, 255]], np.uint8), cv2.COLORMAP_JET)[0, :, ::-1]
+    values = np.array([[0.0, 0.2, 0.05]])
+    pic = visualize.colorize_values(values, np.array([[True, True, False]]), 0.0, 0.1, "jet")
+    np.testing.assert_array_equal(pic[0, 0], jet[0])  # zero error is a colour, not a hole
+    np.testing.assert_array_equal(pic[0, 1], jet[1])  # beyond the range: saturated
+    np.testing.assert_array_equal(pic[0, 2], visualize.INVALID_COLOR)
+    titled = visualize.add_title(pic, "a title")
+    assert titled.shape == (visualize.TITLE_HEIGHT + 1, 3, 3)
+    with pytest.raises(ValueError, match="colormap 'gray'"):
+        visualize.colorize_values(values, values > 0, 0, 1, "gray")
+
+
+def test_error_map_pictures(tmp_path):
+    data = make_data(5, seed=4)
+    # The 'model' is exact on the left half of the frame and 50 % too far on the right.
+    right = np.zeros((H, W), bool)
+    right[:, W // 2:] = True
+
+    def predict(batch):
+        gt = jnp.asarray(batch["depth_gt"])
+        return jnp.where(right, 1.5 * gt, gt)
+
+    writer = evaluation.ErrorMapWriter(tmp_path / "pics", 3)
+    evaluation.evaluate(predict, batches(data, 2, with_ids=True), on_batch=writer)
+    names = sorted(p.name for p in (tmp_path / "pics").iterdir())
+    assert names == ["000_toy_test_0.png", "001_toy_test_1.png", "002_toy_test_2.png"]
+    assert writer.done and writer.depth_range == visualize.depth_range(data["depth_gt"][:2])
+    panel_w, gap = W, 4
+    for k, name in enumerate(names):
+        picture = cv2.imread(str(tmp_path / "pics" / name))[..., ::-1]
+        assert picture.shape == (visualize.TITLE_HEIGHT + H, 5 * panel_w + 4 * gap, 3)
+        body = picture[visualize.TITLE_HEIGHT:]
+        panels = [body[:, i * (panel_w + gap):i * (panel_w + gap) + panel_w] for i in range(5)]
+        rgb_u8 = np.round(data["rgb"][k] * 255).astype(np.uint8)
+        np.testing.assert_array_equal(panels[0], rgb_u8)
+        # Depth panels share the writer's fixed range.
+        np.testing.assert_array_equal(panels[3], visualize.colorize_depth(
+            data["depth_gt"][k], *writer.depth_range))
+        on = data["mask"][k] & (data["depth_gt"][k] >= 0.01)
+        jet = cv2.applyColorMap(np.array([[0, 255]], np.uint8), cv2.COLORMAP_JET)[0, :, ::-1]
+        err = panels[4]
+        if on.any():
+            assert (err[on & ~right] == jet[0]).all()  # exact: level 0 of jet
+            assert (err[on & right] == jet[1]).all()  # 50 % error: saturated
+        grey = np.round(rgb_u8.astype(np.float32).mean(-1) / 3).astype(np.uint8)
+        np.testing.assert_array_equal(err[~on][:, 0], grey[~on])
+
+
+# ------------------------------------------------------------------------- sharded batches
+
+
+def test_global_arrays_on_two_devices_match_host_numpy():
+    proc = run_python("""
+        import numpy as np, jax, jax.numpy as jnp
+        from test_evaluation import make_data, batches, predict_fn
+        from tdcnet_jax import evaluation, sharding
+        from tdcnet_jax.models import TDCNet
+        from test_predict import random_variables
+        assert jax.device_count() == 2
+        mesh = sharding.create_mesh()
+        data = make_data(5)
+        host = evaluation.evaluate(predict_fn, batches(data, 4))
+        glob = evaluation.evaluate(
+            jax.jit(predict_fn), ((sharding.host_to_global(b, mesh), ids)
+                                  for b, ids in batches(data, 4, with_ids=True)))
+        for m in evaluation.METHODS:
+            for k in host[m]:
+                np.testing.assert_allclose(glob[m][k], host[m][k], rtol=1e-6, err_msg=m + k)
+        model = TDCNet(embed_dim=8, depths=(1, 1, 1, 1), num_heads=(1, 1, 1, 1),
+                       window_size=4, decoder_features=16, stem_features=8,
+                       resnet_blocks=(1, 1, 1, 1))
+        variables = random_variables(model)
+        rng = np.random.default_rng(0)
+        batch = {"rgb": rng.random((2, 32, 32, 3), np.float32),
+                 "depth": rng.uniform(0.3, 1.0, (2, 32, 32)).astype(np.float32)}
+        sharded = evaluation.make_predict_fn(model, variables, mesh)(
+            sharding.host_to_global(batch, mesh))
+        assert sharded.sharding.spec == sharding.batch_sharding(mesh).spec
+        single = evaluation.make_predict_fn(model, variables)(batch)
+        np.testing.assert_allclose(np.asarray(sharded), np.asarray(single), atol=1e-5)
+        print("ok")
+    """, devices=2, env={"PYTHONPATH": f"{REPO_ROOT / 'tests'}:{REPO_ROOT}"})
+    assert proc.stdout.strip().endswith("ok")
+
+
+def test_checkpoint_helpers(tmp_path):
+    ckpt = tmp_path / "run" / "checkpoints" / "1200"
+    assert evaluation.default_out_dir(ckpt) == tmp_path / "run" / "eval" / "step_1200"
+    assert evaluation.default_out_dir(tmp_path / "conv") == tmp_path / "conv_eval"
+
+
+def test_save_error_maps_reads_only_the_batches_it_needs(tmp_path):
+    data = make_data(6, seed=5)
+    read = []
+
+    def loader():
+        for i, item in enumerate(batches(data, 2, with_ids=True)):
+            read.append(i)
+            yield item
+
+    paths = evaluation.save_error_maps(predict_fn, loader(), tmp_path / "maps", num=3)
+    assert [p.name for p in paths] == ["000_toy_test_0.png", "001_toy_test_1.png",
+                                       "002_toy_test_2.png"]
+    assert read == [0, 1]  # 3 pictures from batches of 2: the third batch is never read
+    first = cv2.imread(str(paths[0]))[visualize.TITLE_HEIGHT:, :W, ::-1]
+    np.testing.assert_array_equal(first, np.round(data["rgb"][0] * 255).astype(np.uint8))

@@ -1,0 +1,231 @@
+"""train.py end to end on a tiny config: resume after SIGKILL, SIGTERM, two processes, wrong use.
+
+Every run is a subprocess (as a user runs it); they share one persistent compilation cache, so
+only the first run of each program pays for XLA compilation.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from flax import traverse_util
+
+from tdcnet_jax import checkpointing
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+TINY = [
+    "--config", str(REPO / "configs" / "synthetic.py"),
+    "--config.model.embed_dim=8", "--config.model.depths=1,1,1,1",
+    "--config.model.num_heads=1,1,1,1", "--config.model.window_size=4",
+    "--config.model.decoder_features=16", "--config.model.stem_features=8",
+    "--config.model.resnet_blocks=1,1,1,1",
+    "--config.data.image_size=32,48", "--config.data.num_workers=0",
+    "--config.data.val_fraction=0.2", "--config.batch_size=4", "--config.eval_batch_size=4",
+    "--config.num_epochs=5", "--config.optim.lr_milestones=3,4",
+    "--config.log_every_steps=1", "--config.checkpoint_every_steps=2",
+    "--config.num_eval_pictures=1",
+]
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory, synthetic_tfds):
+    root = tmp_path_factory.mktemp("train")
+    data_dir = synthetic_tfds
+    # JAX_COMPILATION_CACHE_DIR (set by conftest) is shared with the subprocesses.
+    environ = dict(os.environ, JAX_PLATFORMS="cpu",
+                   XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    environ.pop("TDCNET_DEBUG", None)
+    return {"root": root, "env": environ,
+            "args": TINY + [f"--config.data.data_dir={data_dir}",
+                            "--config.data.synthetic.num_scenes=8",
+                            "--config.data.synthetic.seed=3"]}
+
+
+def _cmd(env, workdir, *extra):
+    return [sys.executable, str(REPO / "train.py"), *env["args"], "--workdir", str(workdir),
+            *extra]
+
+
+def _run(env, workdir, *extra, timeout=900, environ=None):
+    return subprocess.run(_cmd(env, workdir, *extra), capture_output=True, text=True,
+                          timeout=timeout, env=environ or env["env"], cwd=REPO)
+
+
+def _params(workdir, step=None):
+    _, variables, _ = checkpointing.load(workdir, step)
+    return traverse_util.flatten_dict(variables)
+
+
+def _losses(workdir) -> dict[int, float]:
+    """Train loss per step from metrics.jsonl (the last line written for each step)."""
+    out = {}
+    for line in (workdir / "metrics.jsonl").read_text().splitlines():
+        record = json.loads(line)
+        if "train/loss" in record:
+            out[record["step"]] = record["train/loss"]
+    return out
+
+
+def _wait_for_checkpoint(workdir, proc, timeout=900) -> int:
+    deadline = time.time() + timeout
+    ckpts = workdir / "checkpoints"
+    while time.time() < deadline:
+        steps = [int(p.name) for p in ckpts.glob("*") if p.name.isdigit()] if ckpts.is_dir() \
+            else []
+        if steps:
+            return max(steps)
+        if proc.poll() is not None:
+            raise AssertionError(f"train.py ended before a checkpoint: {proc.communicate()}")
+        time.sleep(0.02)
+    raise AssertionError("no checkpoint appeared")
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(env):
+    workdir = env["root"] / "uninterrupted"
+    proc = _run(env, workdir)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return workdir
+
+
+def test_uninterrupted_run_writes_results_and_logs(uninterrupted):
+    results = json.loads((uninterrupted / "results.json").read_text())
+    split = results["synthetic_transparent:test"]
+    for method in ("model", "raw_depth", "inpainted_raw_depth"):
+        assert set(split[method]) == {"mse", "rmse", "rel", "mae", "delta_1.05", "delta_1.10",
+                                      "delta_1.25"}
+    assert results["selected_by"].startswith("validation slice of synthetic_transparent:train")
+    best = results["step"]
+    assert (uninterrupted / "checkpoints" / str(best)).is_dir()
+    assert list((uninterrupted / "tensorboard").glob("events.out.tfevents.*"))
+    assert list((uninterrupted / "pictures").rglob("*.png"))
+    epochs = [json.loads(l) for l in (uninterrupted / "metrics.jsonl").read_text().splitlines()
+              if "epoch/epoch" in l]
+    assert [e["epoch/epoch"] for e in epochs] == [0, 1, 2, 3, 4]
+    assert all("epoch/val_rmse" in e for e in epochs)
+    # The best checkpoint is the one with the lowest validation RMSE.
+    by_step = {e["step"]: e["epoch/val_rmse"] for e in epochs}
+    assert by_step[best] == min(by_step.values())
+
+
+def test_sigkill_then_same_command_resumes_to_the_same_parameters(env, uninterrupted):
+    workdir = env["root"] / "killed"
+    proc = subprocess.Popen(_cmd(env, workdir), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            env=env["env"], cwd=REPO)
+    step = _wait_for_checkpoint(workdir, proc)
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate(timeout=60)
+    total = len([s for s in _losses(uninterrupted)])
+    assert step < total
+
+    resumed = _run(env, workdir)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    line = next(l for l in resumed.stdout.splitlines() if l.startswith("resumed from step"))
+    resumed_from = int(line.split()[-1])
+    assert step <= resumed_from < total
+    # The resumed run saw the same batches: identical losses at every step, then parameters.
+    ours, ref = _losses(workdir), _losses(uninterrupted)
+    assert sorted(ours) == sorted(ref)
+    for s in ref:
+        assert ours[s] == pytest.approx(ref[s], rel=1e-6, abs=1e-9), s
+    final = max(int(p.name) for p in (uninterrupted / "checkpoints").iterdir()
+                if p.name.isdigit())
+    a, b = _params(uninterrupted, final), _params(workdir, final)
+    assert a.keys() == b.keys()
+    for key in a:
+        np.testing.assert_allclose(np.asarray(b[key]), np.asarray(a[key]), rtol=1e-6,
+                                   atol=1e-7, err_msg=str(key))
+    assert json.loads((workdir / "results.json").read_text())["step"] == \
+        json.loads((uninterrupted / "results.json").read_text())["step"]
+
+
+def test_sigterm_saves_the_step_it_stopped_at(env):
+    workdir = env["root"] / "terminated"
+    proc = subprocess.Popen(_cmd(env, workdir), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=env["env"], cwd=REPO)
+    _wait_for_checkpoint(workdir, proc)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err[-3000:]
+    line = next(l for l in (out + err).splitlines() if "SIGTERM: saved a checkpoint at step" in l)
+    stopped = int(line.split("step ")[1].split(";")[0])
+    steps = sorted(int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit())
+    assert steps[-1] == stopped
+    assert not (workdir / "results.json").exists()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_train_like_one_with_the_same_global_batch(env):
+    # Pure depth loss: at initialization the prediction is nearly flat, and its surface normals
+    # (the smooth loss) turn float32 reduction-order differences into different gradients.
+    args = ("--max_steps=3", "--config.loss.alpha=0.0")
+    single = env["root"] / "single"
+    proc = _run(env, single, *args)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+
+    multi = env["root"] / "multi"
+    port = _free_port()
+    procs = [subprocess.Popen(
+        _cmd(env, multi, *args, f"--coordinator_address=127.0.0.1:{port}",
+             "--num_processes=2", f"--process_id={i}"),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env["env"], cwd=REPO)
+        for i in range(2)]
+    checksums = []
+    for i, p in enumerate(procs):
+        out, err = p.communicate(timeout=900)
+        assert p.returncode == 0, err[-3000:]
+        line = next(l for l in out.splitlines() if l.startswith(f"process {i} of 2:"))
+        checksums.append(line.split("parameter checksum ")[1])
+    assert checksums[0] == checksums[1]  # both processes hold the same parameters
+    a, b = _params(single, 3), _params(multi, 3)
+    for key in a:
+        # atol: the attention key bias has a mathematically zero gradient (softmax ignores a
+        # constant per query); Adam scales its rounding noise up to moves of ~1e-5.
+        np.testing.assert_allclose(np.asarray(b[key]), np.asarray(a[key]), rtol=1e-4,
+                                   atol=5e-5, err_msg=str(key))
+
+
+def _one_line_error(proc) -> str:
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-3000:])
+    lines = [l for l in proc.stderr.splitlines() if l.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), proc.stderr[-3000:]
+    assert "Traceback" not in proc.stderr
+    return lines[0]
+
+
+def test_wrong_use_ends_with_one_line(env, tmp_path):
+    train = [sys.executable, str(REPO / "train.py")]
+    run = {"capture_output": True, "text": True, "timeout": 300, "env": env["env"], "cwd": REPO}
+    line = _one_line_error(subprocess.run(train + ["--workdir", str(tmp_path / "w")], **run))
+    assert "--config is required" in line
+
+    line = _one_line_error(subprocess.run(
+        train + ["--config", str(REPO / "configs" / "transcg.py"), "--workdir",
+                 str(tmp_path / "w"), f"--config.data.data_dir={tmp_path / 'empty_tfds'}"],
+        **run))
+    assert "transcg" in line and "https://graspnet.net/transcg" in line
+    assert "--config.data.manual_dir.transcg" in line
+
+    two_devices = dict(env["env"], XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    line = _one_line_error(_run(env, tmp_path / "w2", "--config.batch_size=3",
+                                environ=two_devices))
+    assert "batch size 3 is not divisible by the 2 devices" in line
+
+    line = _one_line_error(subprocess.run(
+        train + ["--config", str(tmp_path / "missing.py"), "--workdir", str(tmp_path / "w")],
+        **run))
+    assert "missing.py" in line
