@@ -14,7 +14,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import pathlib
 import resource
+import sys
 import time
 
 import jax
@@ -24,10 +26,8 @@ import numpy as np
 from tdcnet_jax.convert import from_torch_state_dict
 from tdcnet_jax.models import TDCNet
 
-try:
-    from official_torch import DEFAULT_OFFICIAL_REPO, official_model_class
-except ImportError:  # run from the repository root as a module
-    from benchmarks.official_torch import DEFAULT_OFFICIAL_REPO, official_model_class
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from official_torch import DEFAULT_OFFICIAL_REPO, official_model_class  # noqa: E402
 
 
 def peak_rss_mib() -> float:

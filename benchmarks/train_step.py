@@ -18,9 +18,7 @@ import os
 import pathlib
 import platform
 import resource
-import subprocess
 import sys
-import tempfile
 import time
 
 import numpy as np
@@ -28,8 +26,9 @@ import numpy as np
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
-DEFAULT_OFFICIAL = "/work/.mirror/XianghuiFan+TDCNet/repo"
-OFFICIAL_FILES = ("model.py", "resnet.py", "swin_transformer.py")
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from official_torch import DEFAULT_OFFICIAL_REPO as DEFAULT_OFFICIAL  # noqa: E402
+from official_torch import official_model_class  # noqa: E402
 
 
 def synthetic_batch(b: int, h: int, w: int, seed: int = 0) -> dict[str, np.ndarray]:
@@ -107,17 +106,6 @@ def bench_jax(args) -> dict:
     return result
 
 
-def _read_official(repo: str, name: str) -> str:
-    path = pathlib.Path(repo)
-    if (path / "models" / name).is_file():  # a work tree
-        return (path / "models" / name).read_text()
-    try:  # a bare mirror
-        return subprocess.run(["git", "-C", repo, "show", f"HEAD:models/{name}"], check=True,
-                              capture_output=True, text=True).stdout
-    except (subprocess.CalledProcessError, FileNotFoundError) as e:
-        raise SystemExit(f"--official_repo {repo}: cannot read models/{name} ({e})") from e
-
-
 def _torch_smooth_loss(torch, pred, gt, k, mask):
     """The smooth loss of tdcnet_jax.losses (PROTOCOL.md 2b) written in torch, for timing."""
     b, h, w = pred.shape
@@ -143,17 +131,8 @@ def bench_torch(args) -> dict:
     import torch
 
     torch.set_num_threads(os.cpu_count() or 1)
-    with tempfile.TemporaryDirectory() as tmp:
-        pkg = pathlib.Path(tmp) / "tdcnet_official_models"
-        pkg.mkdir()
-        (pkg / "__init__.py").write_text("")
-        for name in OFFICIAL_FILES:
-            (pkg / name).write_text(_read_official(args.official_repo, name))
-        sys.path.insert(0, tmp)
-        from tdcnet_official_models.model import TDCNet  # noqa: PLC0415
-
-        torch.manual_seed(0)
-        model = TDCNet(lambda_val=1, res=True).train()
+    torch.manual_seed(0)
+    model = official_model_class(args.official_repo)(lambda_val=1, res=True).train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)  # PyTorch defaults, as the official run
     nb = synthetic_batch(args.batch, args.height, args.width)
     rgb = torch.from_numpy(nb["rgb"]).permute(0, 3, 1, 2).contiguous()

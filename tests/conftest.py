@@ -13,12 +13,15 @@ import sys
 import tempfile
 import textwrap
 
-import jax
-import pytest
-
 # RngBitGenerator keys compile several times faster than threefry on XLA:CPU, where parameter
 # initialization otherwise dominates the suite's compile time. Tests never depend on the stream.
-jax.config.update("jax_default_prng_impl", "rbg")
+# (Set in the environment so that the subprocesses the tests start use it too.)
+os.environ.setdefault("JAX_DEFAULT_PRNG_IMPL", "rbg")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+jax.config.update("jax_default_prng_impl", os.environ["JAX_DEFAULT_PRNG_IMPL"])
 
 # One persistent compilation cache for the whole session, shared with the subprocesses the tests
 # start: identical programs (the same tiny model in several tests) compile once.

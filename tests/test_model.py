@@ -66,6 +66,18 @@ def test_conv_transpose_2x2_equals_flax_conv_transpose():
                                rtol=1e-5, atol=1e-5)
 
 
+def test_conv2d_gradient_by_rows_equals_xla_convolution_gradient():
+    from tdcnet_jax.models.layers import _conv, conv2d
+
+    x = jax.random.normal(jax.random.PRNGKey(7), (2, 128, 128, 64))  # takes the GEMM path
+    kernel = jax.random.normal(jax.random.PRNGKey(8), (3, 3, 64, 16)) * 0.1
+    weights = jax.random.normal(jax.random.PRNGKey(9), (2, 128, 128, 16))
+    ours = jax.jit(jax.grad(lambda x, k: jnp.sum(conv2d(x, k, 1, 1) * weights), (0, 1)))(x, kernel)
+    ref = jax.jit(jax.grad(lambda x, k: jnp.sum(_conv(x, k, 1, 1) * weights), (0, 1)))(x, kernel)
+    for a, b in zip(ours, ref, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.abs(b).max()))
+
+
 def test_batchnorm_follows_pytorch_running_statistics():
     x = jax.random.normal(jax.random.PRNGKey(2), (3, 4, 5, 2)) * 2.0 + 1.0
     bn = BatchNorm(momentum=0.1, epsilon=1e-5)
@@ -142,6 +154,35 @@ def test_odd_size_equals_the_crop_of_the_explicitly_padded_input():
     padded_out = apply(variables, rgb_p, depth_p)
     assert padded_out.shape == (1, 112, 160)
     np.testing.assert_allclose(out, padded_out[:, :100, :150], rtol=1e-5, atol=1e-6)
+
+
+def test_initialization_follows_the_official_model():
+    model = TDCNet(**TINY)
+    params = jax.jit(model.init)(jax.random.PRNGKey(0), jnp.zeros((1, 32, 32, 3)),
+                                 jnp.zeros((1, 32, 32)))["params"]
+    # (leaf, expected std or uniform bound): every Conv2d N(0, 2/(k*k*out)) (TDCNet.__init__),
+    # conv biases and ConvTranspose2d U(+-1/sqrt(fan_in)) (PyTorch), Swin linears N(0, 0.02^2).
+    normal = {
+        ("decoder", "up2", "conv1", "kernel"): np.sqrt(2 / (9 * (16 + 32))),
+        ("resnet", "conv1", "kernel"): np.sqrt(2 / (49 * 64)),
+        ("fusion", "MFFM1", "pa", "kernel"): np.sqrt(2 / (49 * 16)),
+        ("fusion", "MFFM3", "conv", "kernel"): np.sqrt(2 / 64),
+        ("swin", "layers_2_blocks_0", "fc1", "kernel"): 0.02,
+    }
+    uniform = {
+        ("decoder", "up2", "conv1", "bias"): 1 / np.sqrt(9 * (16 + 32)),
+        ("decoder", "up4", "up", "kernel"): 1 / np.sqrt(4 * 8),
+        ("fusion", "MFFM1", "pa", "bias"): 1 / np.sqrt(98),
+    }
+    flat = {tuple(p.key for p in path): v for path, v in
+            jax.tree_util.tree_flatten_with_path(params)[0]}
+    for key, std in normal.items():
+        assert abs(np.std(flat[key]) / std - 1) < 0.15, key
+    for key, bound in uniform.items():
+        values = np.asarray(flat[key])
+        assert values.max() <= bound and values.min() >= -bound, key
+        assert values.max() > 0.5 * bound and values.min() < -0.5 * bound, key
+    assert np.all(np.asarray(params["swin"]["layers_0_blocks_0"]["fc1"]["bias"]) == 0)
 
 
 def test_input_shapes_are_checked():

@@ -8,6 +8,7 @@ strided transposed convolution very slowly, so those two are expressed as slices
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import flax.linen as nn
@@ -16,6 +17,19 @@ import jax.numpy as jnp
 import numpy as np
 
 Dtype = Any
+
+# The official initialization (TDCNet.__init__ re-initializes every Conv2d; timm's Swin init for
+# the linear layers; PyTorch's defaults elsewhere), so that training from scratch starts where
+# the official code started.
+conv_kernel_init = nn.initializers.variance_scaling(2.0, "fan_out", "normal")  # N(0, 2/(k*k*out))
+linear_kernel_init = nn.initializers.normal(0.02)  # timm trunc_normal_(std=.02), cut at +-2
+
+
+def uniform_init(bound: float):
+    """U(-bound, bound): PyTorch's default for conv biases (bound = 1/sqrt(fan_in))."""
+    def init(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, -bound, bound)
+    return init
 
 
 class BatchNorm(nn.Module):
@@ -82,6 +96,58 @@ def conv(features: int, kernel: int, *, stride: int = 1, padding: int | None = N
     return Conv2d(features, kernel, stride, pad, use_bias, dtype=dtype, name=name)
 
 
+def _conv(x: jax.Array, kernel: jax.Array, stride: int, padding: int) -> jax.Array:
+    return jax.lax.conv_general_dilated(x, kernel, (stride, stride),
+                                        ((padding, padding), (padding, padding)),
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+def _kernel_grad_by_rows(x: jax.Array, g: jax.Array, k: int, padding: int) -> jax.Array:
+    """Kernel gradient of a stride-1 conv as k GEMMs (one per kernel row, the k column shifts
+    stacked along channels): dk[ky, kx] = sum over pixels of x[shifted by (ky, kx)] g^T."""
+    h, w = g.shape[1:3]
+    xp = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
+    rows = []
+    for ky in range(k):
+        shifted = jnp.concatenate([xp[:, ky:ky + h, kx:kx + w] for kx in range(k)], axis=-1)
+        rows.append(jnp.einsum("bhwi,bhwo->io", shifted, g).reshape(k, x.shape[-1], -1))
+    return jnp.stack(rows)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _conv_rows_vjp(x, kernel, stride, padding):
+    return _conv(x, kernel, stride, padding)
+
+
+def _conv_rows_fwd(x, kernel, stride, padding):
+    return _conv(x, kernel, stride, padding), (x, kernel)
+
+
+def _conv_rows_bwd(stride, padding, residuals, g):
+    x, kernel = residuals
+    dx = jax.vjp(lambda x: _conv(x, kernel, stride, padding), x)[1](g)[0]
+    dk = _kernel_grad_by_rows(x, g, kernel.shape[0], padding).astype(kernel.dtype)
+    return dx, dk
+
+
+_conv_rows_vjp.defvjp(_conv_rows_fwd, _conv_rows_bwd)
+
+
+def conv2d(x: jax.Array, kernel: jax.Array, stride: int = 1, padding: int = 0) -> jax.Array:
+    """NHWC x HWIO convolution with zero padding.
+
+    On XLA:CPU the kernel gradient of a wide stride-1 convolution is several times slower than
+    its forward pass; there, for 3x3 and larger kernels over >= 64 input channels and enough
+    pixels, it is computed as GEMMs instead (measured 1.3-2x faster for the decoder's convs,
+    slower for narrow ones). Other backends use XLA's own convolution gradients.
+    """
+    b, h, w, c = x.shape
+    if (jax.default_backend() == "cpu" and stride == 1 and kernel.shape[0] > 1 and c >= 64
+            and b * h * w * c >= 2_000_000):
+        return _conv_rows_vjp(x, kernel, stride, padding)
+    return _conv(x, kernel, stride, padding)
+
+
 class Conv2d(nn.Module):
     """Zero-padded 2-D convolution, NHWC, kernel (k, k, in, out) as ``flax.linen.Conv``.
 
@@ -99,27 +165,31 @@ class Conv2d(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array, return_bias: bool = False):
         k = self.kernel_size
-        kernel = self.param("kernel", nn.initializers.lecun_normal(),
-                            (k, k, x.shape[-1], self.features))
-        p = self.padding
-        y = jax.lax.conv_general_dilated(
-            x.astype(self.dtype), kernel.astype(self.dtype), (self.stride, self.stride),
-            ((p, p), (p, p)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        kernel = self.param("kernel", conv_kernel_init, (k, k, x.shape[-1], self.features))
+        y = conv2d(x.astype(self.dtype), kernel.astype(self.dtype), self.stride, self.padding)
         if not self.use_bias:
             return (y, None) if return_bias else y
-        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        bias = self.param("bias", uniform_init(1 / np.sqrt(k * k * x.shape[-1])),
+                          (self.features,))
         return (y, bias) if return_bias else y + bias.astype(self.dtype)
 
 
 def _shifted_sum(inputs, kernel: jax.Array) -> jax.Array:
+    # A scan over kernel rows (columns unrolled) keeps the program small: XLA:CPU compiles the
+    # fully unrolled k*k taps several times slower, for no faster code.
     k = kernel.shape[0]
     b, hp, wp, c = inputs[0].shape
     h, w = hp - k + 1, wp - k + 1
-    out = jnp.zeros((b, h, w, c), inputs[0].dtype)
-    for t, x in enumerate(inputs):
-        for dy in range(k):
+
+    def row(out, dy):
+        taps = jax.lax.dynamic_index_in_dim(kernel, dy, 0, keepdims=False)  # (k, T, C)
+        for t, x in enumerate(inputs):
+            rows = jax.lax.dynamic_slice_in_dim(x, dy, h, axis=1)
             for dx in range(k):
-                out = out + x[:, dy:dy + h, dx:dx + w, :] * kernel[dy, dx, t]
+                out = out + rows[:, :, dx:dx + w, :] * taps[dx, t]
+        return out, None
+
+    out, _ = jax.lax.scan(row, jnp.zeros((b, h, w, c), inputs[0].dtype), jnp.arange(k))
     return out
 
 
@@ -128,7 +198,7 @@ def shifted_depthwise_conv(inputs: tuple[jax.Array, ...], kernel: jax.Array) -> 
     """Sum over inputs t of a depthwise VALID conv of ``inputs[t]`` with ``kernel[:, :, t]``.
 
     inputs: T arrays (B, H + k - 1, W + k - 1, C) (already padded); kernel: (k, k, T, C).
-    Returns (B, H, W, C). Written as k*k shifted slices, which XLA fuses into one loop, with a
+    Returns (B, H, W, C). Written as shifted slices, which XLA fuses into loops, with a
     hand-written backward pass: the input gradient is the same shifted sum over the zero-padded
     output gradient with the flipped kernel, the kernel gradient k*k*T reductions. (Autodiff of
     the slices would pad the gradient once per tap; ``feature_group_count`` convolutions have a
@@ -149,12 +219,14 @@ def _shifted_bwd(residuals, g):
     flipped = kernel[::-1, ::-1]
     d_inputs = tuple(_shifted_sum((g_padded,), flipped[:, :, t:t + 1]).astype(x.dtype)
                      for t, x in enumerate(inputs))
-    d_kernel = jnp.stack([
-        jnp.stack([
-            jnp.stack([jnp.sum(x[:, dy:dy + h, dx:dx + w, :] * g, axis=(0, 1, 2))
-                       for x in inputs])
+
+    def kernel_row(_, dy):
+        rows = [jax.lax.dynamic_slice_in_dim(x, dy, h, axis=1) for x in inputs]
+        return None, jnp.stack([
+            jnp.stack([jnp.sum(r[:, :, dx:dx + w, :] * g, axis=(0, 1, 2)) for r in rows])
             for dx in range(k)])
-        for dy in range(k)])
+
+    _, d_kernel = jax.lax.scan(kernel_row, None, jnp.arange(k))
     return d_inputs, d_kernel.astype(kernel.dtype)
 
 
@@ -179,11 +251,9 @@ class PairedGroupConv(nn.Module):
     def __call__(self, a: jax.Array, b: jax.Array) -> jax.Array:
         c = a.shape[-1]
         k = self.kernel_size
-        # PyTorch's default init: U(-1/sqrt(fan_in), 1/sqrt(fan_in)), fan_in = 2 * k * k.
-        bound = 1.0 / np.sqrt(2 * k * k)
-        init = nn.initializers.uniform(2 * bound)
-        kernel = self.param("kernel", lambda key, s: init(key, s) - bound, (k, k, 2, c))
-        bias = self.param("bias", lambda key, s: init(key, s) - bound, (c,))
+        # A Conv2d of the official model: N(0, 2/(k*k*C)) kernel, U(+-1/sqrt(2*k*k)) bias.
+        kernel = self.param("kernel", conv_kernel_init, (k, k, 2, c))
+        bias = self.param("bias", uniform_init(1.0 / np.sqrt(2 * k * k)), (c,))
         pad = k // 2
         if self.pad_mode == "reflect":
             padded = [reflect_pad(a, pad), reflect_pad(b, pad)]
@@ -211,9 +281,10 @@ class ConvTranspose2x2(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array, return_bias: bool = False):
         in_features = x.shape[-1]
-        kernel = self.param("kernel", nn.initializers.lecun_normal(),
-                            (2, 2, in_features, self.features))
-        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        # PyTorch's ConvTranspose2d default: U(+-1/sqrt(fan_in)) with its fan_in = out * 2 * 2.
+        bound = 1.0 / np.sqrt(4 * self.features)
+        kernel = self.param("kernel", uniform_init(bound), (2, 2, in_features, self.features))
+        bias = self.param("bias", uniform_init(bound), (self.features,))
         # flax's (non-transposed) kernel layout is spatially flipped relative to the scatter taps.
         taps = kernel[::-1, ::-1].astype(self.dtype)
         y = jnp.einsum("bhwc,klco->bhkwlo", x.astype(self.dtype), taps)

@@ -31,8 +31,16 @@ from __future__ import annotations
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from tdcnet_jax.models.layers import Dtype, PairedGroupConv, avg_pool_half, reflect_pad
+from tdcnet_jax.models.layers import (
+    Dtype,
+    PairedGroupConv,
+    avg_pool_half,
+    conv_kernel_init,
+    reflect_pad,
+    uniform_init,
+)
 
 VARIANTS = ("official", "paper")
 
@@ -51,7 +59,8 @@ class SpatialAttention(nn.Module):
         mean, mx = jnp.mean(x, -1, keepdims=True), jnp.max(x, -1, keepdims=True)
         stats = [mean, mx] if self.order == "mean_max" else [mx, mean]
         y = reflect_pad(jnp.concatenate(stats, -1), 3)
-        return nn.Conv(1, (7, 7), padding="VALID", dtype=self.dtype, name="conv")(y)
+        return nn.Conv(1, (7, 7), padding="VALID", dtype=self.dtype, name="conv",
+                       kernel_init=conv_kernel_init, bias_init=uniform_init(1 / np.sqrt(98)))(y)
 
 
 class ChannelAttention(nn.Module):
@@ -64,8 +73,15 @@ class ChannelAttention(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         c = x.shape[-1]
         y = jnp.mean(x, axis=(1, 2), keepdims=True)
-        y = nn.relu(nn.Dense(c // self.reduction, dtype=self.dtype, name="fc1")(y))
-        return nn.Dense(c, dtype=self.dtype, name="fc2")(y)
+        y = nn.relu(pointwise_conv(c // self.reduction, c, self.dtype, "fc1")(y))
+        return pointwise_conv(c, c // self.reduction, self.dtype, "fc2")(y)
+
+
+def pointwise_conv(features: int, in_features: int, dtype: Dtype, name: str) -> nn.Dense:
+    """A 1x1 Conv2d as a Dense over channels, initialized as the official model's convs:
+    N(0, 2/features) kernel, U(+-1/sqrt(in_features)) bias."""
+    return nn.Dense(features, dtype=dtype, kernel_init=conv_kernel_init,
+                    bias_init=uniform_init(1 / np.sqrt(in_features)), name=name)
 
 
 def pool_and_replicate(previous: jax.Array) -> jax.Array:
@@ -104,13 +120,14 @@ class MFFM(nn.Module):
             self.sow("intermediates", "pa_out", w)
             w = jax.nn.sigmoid(w)
             out = x + w * pooled + (1 - w) * f_add
-            out = nn.Dense(f_add.shape[-1], dtype=self.dtype, name="conv")(out)
+            c = f_add.shape[-1]
+            out = pointwise_conv(c, c, self.dtype, "conv")(out)
             self.sow("intermediates", "out", out)
             return out
         w = jax.nn.sigmoid(gconv(attention, x))
         self.sow("intermediates", "pa_out", w)
         c = f_add.shape[-1]
-        out = (nn.Dense(c, dtype=self.dtype, name="conv_a")(w * f_add)
-               + nn.Dense(c, dtype=self.dtype, name="conv_b")((1 - w) * pooled))
+        out = (pointwise_conv(c, c, self.dtype, "conv_a")(w * f_add)
+               + pointwise_conv(c, c, self.dtype, "conv_b")((1 - w) * pooled))
         self.sow("intermediates", "out", out)
         return out

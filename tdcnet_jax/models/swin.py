@@ -22,7 +22,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tdcnet_jax.models.layers import DropPath, Dtype
+from tdcnet_jax.models.layers import (
+    DropPath,
+    Dtype,
+    conv_kernel_init,
+    linear_kernel_init,
+    uniform_init,
+)
 
 LN_EPS = 1e-5
 MASK_VALUE = -100.0  # the official value for attention across shifted regions
@@ -31,6 +37,12 @@ MASK_VALUE = -100.0  # the official value for attention across shifted regions
 def layer_norm(dtype: Dtype, name: str) -> nn.LayerNorm:
     # Two-pass variance: the one-pass E[x^2] - E[x]^2 loses digits against PyTorch.
     return nn.LayerNorm(epsilon=LN_EPS, dtype=dtype, use_fast_variance=False, name=name)
+
+
+def linear(features: int, dtype: Dtype, name: str, use_bias: bool = True) -> nn.Dense:
+    """nn.Linear as timm's Swin initializes it: N(0, 0.02^2) weights, zero bias."""
+    return nn.Dense(features, use_bias=use_bias, dtype=dtype, kernel_init=linear_kernel_init,
+                    name=name)
 
 
 def relative_position_index(window_size: int) -> np.ndarray:
@@ -95,9 +107,9 @@ class WindowAttention(nn.Module):
         head_dim = c // heads
         m = self.window_size
         n = m * m
-        table = self.param("relative_position_bias_table", nn.initializers.truncated_normal(0.02),
+        table = self.param("relative_position_bias_table", linear_kernel_init,
                            ((2 * m - 1) ** 2, heads))
-        qkv = nn.Dense(3 * c, dtype=self.dtype, name="qkv")(x)
+        qkv = linear(3 * c, self.dtype, "qkv")(x)
         qkv = qkv.reshape(*x.shape[:-1], 3, heads, head_dim)
         q, k, v = qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :]
         q = q * (head_dim ** -0.5)
@@ -108,7 +120,7 @@ class WindowAttention(nn.Module):
             logits = logits + mask[:, :, None]
         attn = jax.nn.softmax(logits, axis=-1).astype(self.dtype)
         out = jnp.einsum("...hqk,...khd->...qhd", attn, v).reshape(*x.shape[:-1], c)
-        return nn.Dense(c, dtype=self.dtype, name="proj")(out)
+        return linear(c, self.dtype, "proj")(out)
 
 
 class SwinBlock(nn.Module):
@@ -145,8 +157,8 @@ class SwinBlock(nn.Module):
         drop = DropPath(self.drop_path, name="drop_path")
         x = x + drop(y, deterministic=not train)
         y = layer_norm(self.dtype, "norm2")(x)
-        y = nn.Dense(int(c * self.mlp_ratio), dtype=self.dtype, name="fc1")(y)
-        y = nn.Dense(c, dtype=self.dtype, name="fc2")(nn.relu(y))
+        y = linear(int(c * self.mlp_ratio), self.dtype, "fc1")(y)
+        y = linear(c, self.dtype, "fc2")(nn.relu(y))
         return x + drop(y, deterministic=not train)
 
 
@@ -165,6 +177,8 @@ class PatchEmbed(nn.Module):
         p = self.patch_size
         x = jnp.pad(x, ((0, 0), (0, (-x.shape[1]) % p), (0, (-x.shape[2]) % p), (0, 0)))
         x = nn.Conv(self.features, (p, p), strides=(p, p), padding="VALID", dtype=self.dtype,
+                    kernel_init=conv_kernel_init,
+                    bias_init=uniform_init(1 / np.sqrt(p * p * x.shape[-1])),
                     name="proj")(x.astype(self.dtype))
         return layer_norm(self.dtype, "norm")(x)
 
@@ -182,7 +196,7 @@ class PatchMerging(nn.Module):
         x = jnp.concatenate(
             [x[:, 0::2, 0::2], x[:, 1::2, 0::2], x[:, 0::2, 1::2], x[:, 1::2, 1::2]], axis=-1)
         x = layer_norm(self.dtype, "norm")(x)
-        return nn.Dense(2 * c, use_bias=False, dtype=self.dtype, name="reduction")(x)
+        return linear(2 * c, self.dtype, "reduction", use_bias=False)(x)
 
 
 class SwinBranch(nn.Module):

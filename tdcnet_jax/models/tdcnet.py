@@ -136,6 +136,14 @@ class TDCNet(nn.Module):
             raise ValueError(f"TDCNet.mffm_variant = {self.mffm_variant!r} applies only to "
                              f"fusion='mffm', got fusion={self.fusion!r}")
 
+    def make_fusion(self) -> nn.Module:
+        """The multi-scale fusion: a module mapping [F_add(1..4)] to [F_fuse(1..4)] (same shapes).
+
+        A research variant can subclass TDCNet and return its own module here (README, "Write
+        your own variant"); everything else stays as it is.
+        """
+        return MultiScaleFusion(self.fusion, self.mffm_variant, dtype=self.dtype, name="fusion")
+
     def _branch(self, backbone: str, name: str) -> nn.Module:
         if backbone == "cnn":
             return ResNetBranch(self.widths, self.resnet_blocks, self.stem_features,
@@ -163,8 +171,7 @@ class TDCNet(nn.Module):
         f_add = dual_branch_sum(f_a, f_b)
         for i, f in enumerate(f_add):
             self.sow("intermediates", f"fused_{i}", f)
-        fused = MultiScaleFusion(self.fusion, self.mffm_variant, dtype=self.dtype,
-                                 name="fusion")(f_add)
+        fused = self.make_fusion()(f_add)
         x = Decoder(self.decoder_features, self.residual, self.bn_eps_quirk, dtype=self.dtype,
                     name="decoder")(fused, train)
         self.sow("intermediates", "decoder_out", x)
