@@ -33,7 +33,7 @@ from tdcnet_jax import cli
 
 _CKPT = flags.DEFINE_string("ckpt", None, "model checkpoint, checkpoints/ folder or workdir")
 _STEP = flags.DEFINE_integer("step", None, "training step to evaluate (default: the latest)")
-_CONFIG = config_flags.DEFINE_config_file(
+config_flags.DEFINE_config_file(
     "config", None, "experiment config (configs/*.py) for data locations and test sets",
     lock_config=True)
 _SPLIT = flags.DEFINE_string("split", None, "comma-separated test sets, e.g. transcg:test")
@@ -65,12 +65,7 @@ def main(argv: list[str]) -> int:
     from tdcnet_jax import checkpointing, evaluation  # noqa: PLC0415 (after flag parsing)
     from tdcnet_jax.data import files  # noqa: PLC0415
 
-    config = _CONFIG.value
-    try:
-        if config is not None:
-            config.get("data")  # config_flags reports a file it could not load on first use
-    except OSError as e:
-        cli.fail(e)
+    config = cli.config_flag_value("config")
     splits = _SPLIT.value
     batch_size = _BATCH_SIZE.value
     protocol, num_pictures = _PROTOCOL.value, _NUM_PICTURES.value

@@ -32,7 +32,8 @@ def main(argv):
 
     from tdcnet_jax import cli, trainer
 
-    if FLAGS.config is None:
+    config = cli.config_flag_value("config")
+    if config is None:
         cli.fail("--config is required, e.g. --config configs/synthetic.py")
     if not FLAGS.workdir:
         cli.fail("--workdir is required, e.g. --workdir runs/synthetic")
@@ -45,7 +46,7 @@ def main(argv):
     workdir = pathlib.Path(FLAGS.workdir).expanduser()
     cli.enable_compilation_cache(workdir / "jax_cache")
     with cli.clean_errors():
-        summary = trainer.train_and_evaluate(FLAGS.config, workdir, max_steps=FLAGS.max_steps)
+        summary = trainer.train_and_evaluate(config, workdir, max_steps=FLAGS.max_steps)
     if summary["preempted"]:
         print(f"stopped at step {summary['step']} (checkpoint saved)", flush=True)
     elif summary["step"] < summary["total_steps"]:

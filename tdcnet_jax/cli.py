@@ -40,6 +40,26 @@ def parse_flags(argv: list[str]) -> list[str]:
         fail(str(e))
 
 
+def config_flag_value(name: str = "config"):
+    """The ConfigDict of the ``--<name>`` config-file flag (None when not given).
+
+    ml_collections loads the file lazily and reports a failure over several lines on first use;
+    here a file that does not load ends the program with one line naming it.
+    """
+    from ml_collections import config_flags
+
+    config = flags.FLAGS[name].value
+    if config is None:
+        return None
+    try:
+        config.get("seed")
+    except OSError as e:
+        path = config_flags.get_config_filename(flags.FLAGS[name])
+        reason = [line.strip() for line in str(e).splitlines() if line.strip()][-1]
+        fail(f"Failed loading config file {path}: {reason}")
+    return config
+
+
 def _expected_errors() -> tuple[type[BaseException], ...]:
     from tdcnet_jax.checkpointing import CheckpointError
     from tdcnet_jax.data.files import CorruptFileError, DatasetNotFoundError, DepthUnitError

@@ -58,6 +58,15 @@ def create_train_state(model: nn.Module, tx: optax.GradientTransformation, rng: 
     depth = jnp.zeros((1, h, w), jnp.float32)
     variables = jax.jit(functools.partial(model.init, train=False))({"params": init_rng}, rgb,
                                                                      depth)
+    return train_state_from_variables(model, tx, variables, state_rng, lr_fn=lr_fn, mesh=mesh)
+
+
+def train_state_from_variables(model: nn.Module, tx: optax.GradientTransformation,
+                               variables: Mapping[str, Any], rng: jax.Array, *,
+                               lr_fn: Callable | None = None,
+                               mesh: jax.sharding.Mesh | None = None) -> TrainState:
+    """A step-0 train state on given ``{"params", "batch_stats"}`` (e.g. converted official
+    weights, to fine-tune); rng: the key the train steps split for drop path."""
     params = variables["params"]
     state = TrainState(
         step=jnp.zeros((), jnp.int32),
@@ -66,7 +75,7 @@ def create_train_state(model: nn.Module, tx: optax.GradientTransformation, rng: 
         tx=tx,
         opt_state=tx.init(params),
         batch_stats=variables.get("batch_stats", {}),
-        rng=state_rng,
+        rng=rng,
         skipped_steps=jnp.zeros((), jnp.int32),
         lr_fn=lr_fn,
     )

@@ -106,8 +106,6 @@ def ensure_datasets(data_config: Any) -> None:
     """
     from tdcnet_jax import evaluation
 
-    # Dataset generation forks worker processes: do it before JAX starts its threads, which it
-    # does when a backend is first used (single process: nothing has touched JAX yet).
     multi = jax.distributed.is_initialized()
     if not multi or jax.process_index() == 0:
         syn = data_config.get("synthetic", None) or {}

@@ -18,6 +18,19 @@ import textwrap
 # (Set in the environment so that the subprocesses the tests start use it too.)
 os.environ.setdefault("JAX_DEFAULT_PRNG_IMPL", "rbg")
 
+# XLA:CPU compile time, not run time, dominates these tiny programs: optimization level 0 about
+# halves it and computes the same functions. Set before JAX starts its backend.
+XLA_TEST_FLAGS = "--xla_backend_optimization_level=0"
+
+
+def xla_flags(devices: int = 1) -> str:
+    """XLA_FLAGS for a test process with ``devices`` forced CPU devices."""
+    return f"--xla_force_host_platform_device_count={devices} {XLA_TEST_FLAGS}"
+
+
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + XLA_TEST_FLAGS).strip()
+
+import filelock  # noqa: E402
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
@@ -65,11 +78,19 @@ def torch_module():
 @pytest.fixture(scope="session")
 def synthetic_tfds(tmp_path_factory) -> pathlib.Path:
     """A TFDS folder holding a small built-in synthetic dataset (8 scenes, seed 3: 12 train and
-    4 test examples), prepared once per session in a subprocess (generation forks workers)."""
-    data_dir = tmp_path_factory.mktemp("synthetic_tfds")
-    subprocess.run([sys.executable, "-m", "tdcnet_jax.data.prepare", "--dataset", "synthetic",
-                    "--data_dir", str(data_dir), "--num_scenes", "8", "--seed", "3"],
-                   check=True, capture_output=True, timeout=900, cwd=REPO_ROOT)
+    4 test examples), prepared once per test run by the prepare CLI (pytest-xdist workers share
+    it: the first one to get the lock prepares it)."""
+    shared = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        shared = shared.parent  # the run's folder, above the per-worker ones
+    data_dir = shared / "synthetic_tfds_shared"
+    with filelock.FileLock(str(data_dir) + ".lock"):
+        if not (data_dir / "prepared").is_file():
+            subprocess.run([sys.executable, "-m", "tdcnet_jax.data.prepare", "--dataset",
+                            "synthetic", "--data_dir", str(data_dir), "--num_scenes", "8",
+                            "--seed", "3"], check=True, capture_output=True, timeout=900,
+                           cwd=REPO_ROOT)
+            (data_dir / "prepared").touch()
     return data_dir
 
 
@@ -80,7 +101,7 @@ def run_python(code: str, *, devices: int = 1, env: dict | None = None, timeout:
     Multi-device behaviour needs the flag before jax is imported, hence a subprocess.
     """
     full_env = dict(os.environ)
-    full_env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    full_env["XLA_FLAGS"] = xla_flags(devices)
     full_env["JAX_PLATFORMS"] = "cpu"
     full_env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + full_env.get("PYTHONPATH", "")
     if env:
@@ -91,3 +112,27 @@ def run_python(code: str, *, devices: int = 1, env: dict | None = None, timeout:
         raise AssertionError(
             f"subprocess failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
     return proc
+
+
+def random_variables(abstract, seed: int) -> dict:
+    """Values of flax's kind for each leaf of ``jax.eval_shape(model.init, ...)``: kernels
+    N(0, 1/fan_in), relative-position tables N(0, 0.02^2), norm scales 1, biases 0, running
+    mean 0 and variance 1. (No compiled init: its random-number code is slow to compile.)"""
+    import jax.numpy as jnp  # noqa: PLC0415
+    import numpy as np  # noqa: PLC0415
+    from flax import traverse_util  # noqa: PLC0415
+
+    rng = np.random.default_rng(seed)
+    out = {}
+    for path, leaf in traverse_util.flatten_dict(abstract).items():
+        name, shape = path[-1], leaf.shape
+        if name == "kernel":
+            value = rng.normal(size=shape) / np.sqrt(np.prod(shape[:-1]))
+        elif name == "relative_position_bias_table":
+            value = 0.02 * rng.normal(size=shape)
+        elif name in ("scale", "var"):
+            value = np.ones(shape)
+        else:
+            value = np.zeros(shape)
+        out[path] = jnp.asarray(value, leaf.dtype)
+    return traverse_util.unflatten_dict(out)

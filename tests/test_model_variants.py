@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import random_variables
 from flax import traverse_util
 
 from tdcnet_jax.models import TDCNet, create_model
@@ -253,26 +254,6 @@ def test_bad_options_are_rejected_with_the_option_named():
 # ------------------------------------------------------------- compiled runs on real data
 
 
-def _random_variables(abstract, seed: int) -> dict:
-    """Values of flax's kind for each leaf: kernels N(0, 1/fan_in), relative-position tables
-    N(0, 0.02^2), norm scales 1, biases 0, running mean 0 and variance 1."""
-    rng = np.random.default_rng(seed)
-    flat = traverse_util.flatten_dict(abstract)
-    out = {}
-    for path, leaf in flat.items():
-        name, shape = path[-1], leaf.shape
-        if name == "kernel":
-            value = rng.normal(size=shape) / np.sqrt(np.prod(shape[:-1]))
-        elif name == "relative_position_bias_table":
-            value = 0.02 * rng.normal(size=shape)
-        elif name in ("scale", "var"):
-            value = np.ones(shape)
-        else:
-            value = np.zeros(shape)
-        out[path] = jnp.asarray(value, leaf.dtype)
-    return traverse_util.unflatten_dict(out)
-
-
 # Two variants that between them run the new code paths on data: the Swin branch on depth, the
 # CNN branch on RGB-D and on RGB, both scope schemes ("resnet"/"swin" and "resnet_a"/"resnet_b")
 # and both parameter-free fusions. Their fusion and decoder see the same shapes as with the MFFM,
@@ -291,7 +272,7 @@ def test_variant_trains_one_step_compiled(options):
     k1, k2 = jax.random.split(jax.random.PRNGKey(2))
     rgb = jax.random.uniform(k1, (B, 32, 32, 3))
     depth = 0.3 + jax.random.uniform(k2, (B, 32, 32))
-    variables = _random_variables(jax.eval_shape(model.init, jax.random.PRNGKey(0), rgb, depth),
+    variables = random_variables(jax.eval_shape(model.init, jax.random.PRNGKey(0), rgb, depth),
                                   seed=3)
     grad_fn = jax.value_and_grad(_train_loss(model), has_aux=True)
     args = (variables["params"], variables["batch_stats"], rgb, depth, jax.random.PRNGKey(4))

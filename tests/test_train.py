@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import xla_flags
 from flax import traverse_util
 
 from tdcnet_jax import checkpointing
@@ -42,7 +43,7 @@ def env(tmp_path_factory, synthetic_tfds):
     data_dir = synthetic_tfds
     # JAX_COMPILATION_CACHE_DIR (set by conftest) is shared with the subprocesses.
     environ = dict(os.environ, JAX_PLATFORMS="cpu",
-                   XLA_FLAGS="--xla_force_host_platform_device_count=1")
+                   XLA_FLAGS=xla_flags(1))
     environ.pop("TDCNET_DEBUG", None)
     return {"root": root, "env": environ,
             "args": TINY + [f"--config.data.data_dir={data_dir}",
@@ -220,7 +221,7 @@ def test_wrong_use_ends_with_one_line(env, tmp_path):
     assert "transcg" in line and "https://graspnet.net/transcg" in line
     assert "--config.data.manual_dir.transcg" in line
 
-    two_devices = dict(env["env"], XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    two_devices = dict(env["env"], XLA_FLAGS=xla_flags(2))
     line = _one_line_error(_run(env, tmp_path / "w2", "--config.batch_size=3",
                                 environ=two_devices))
     assert "batch size 3 is not divisible by the 2 devices" in line

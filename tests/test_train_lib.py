@@ -205,14 +205,12 @@ def four_devices(request, tmp_path_factory):
         yield None
         return
     path = tmp_path_factory.mktemp("four_devices") / "four.npz"
-    # Optimisation level 0 only shortens the subprocess's compilation.
-    flags = "--xla_force_host_platform_device_count=4 --xla_backend_optimization_level=0"
     code = MULTI_DEVICE.replace("OUT_PATH", repr(str(path)))
     errors = []
 
     def run():
         try:
-            run_python(code, devices=4, env={"XLA_FLAGS": flags}, cwd=REPO_ROOT)
+            run_python(code, devices=4, cwd=REPO_ROOT)
         except BaseException as e:  # noqa: BLE001 - re-raised in the test
             errors.append(e)
 

@@ -329,10 +329,10 @@ def generate_raw(raw_dir: str | os.PathLike, config: GeneratorConfig = Generator
     if workers <= 1:
         metas = [generate_scene(*job) for job in jobs]
     else:
-        # fork where there is one: "spawn" would re-import the caller's main module (train.py:
-        # JAX) in every worker; the workers only use numpy and OpenCV, one OpenCV thread each.
-        methods = multiprocessing.get_all_start_methods()
-        ctx = multiprocessing.get_context("fork" if "fork" in methods else None)
+        # "spawn", never "fork": a fork of a process that runs JAX, TensorFlow or OpenCV threads
+        # can deadlock on a lock some thread held (it did, under pytest). The workers only use
+        # numpy and OpenCV, one OpenCV thread each.
+        ctx = multiprocessing.get_context("spawn")
         with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx,
                                                     initializer=cv2.setNumThreads,
                                                     initargs=(1,)) as pool:
