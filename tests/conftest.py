@@ -136,3 +136,18 @@ def random_variables(abstract, seed: int) -> dict:
             value = np.zeros(shape)
         out[path] = jnp.asarray(value, leaf.dtype)
     return traverse_util.unflatten_dict(out)
+
+
+def cv2_inpainted(depth, mask):
+    """The inpainting baseline written directly with OpenCV (the tests' reference for
+    ``evaluation.inpaint_batch``): (B, H, W) metres, holes = no depth or transparent mask."""
+    import cv2  # noqa: PLC0415
+    import numpy as np  # noqa: PLC0415
+
+    out = []
+    for d, m in zip(depth, mask):
+        hole = (d <= 0) | m
+        filled = cv2.inpaint(np.where(hole, 0, d).astype(np.float32), hole.astype(np.uint8), 5,
+                             cv2.INPAINT_NS)
+        out.append(np.where(hole, filled, d))
+    return np.stack(out)

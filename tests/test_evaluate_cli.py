@@ -19,7 +19,7 @@ import jax
 import ml_collections
 import numpy as np
 import pytest
-from conftest import REPO_ROOT
+from conftest import REPO_ROOT, cv2_inpainted
 from test_predict import random_variables
 
 from configs import default
@@ -111,16 +111,6 @@ def pipeline_arrays(data_config, spec: str, image_size) -> dict[str, np.ndarray]
     batch = next(iter(pipeline.make_eval_loader(data, spec, 64)))
     keep = batch["valid"]
     return {k: np.asarray(batch[k])[keep] for k in ("rgb", "depth", "depth_gt", "mask")}
-
-
-def cv2_inpainted(depth, mask):
-    out = []
-    for d, m in zip(depth, mask):
-        hole = (d <= 0) | m
-        filled = cv2.inpaint(np.where(hole, 0, d).astype(np.float32), hole.astype(np.uint8), 5,
-                             cv2.INPAINT_NS)
-        out.append(np.where(hole, filled, d))
-    return np.stack(out)
 
 
 def assert_metrics_close(got: dict, want: dict, rtol=2e-6, atol=1e-6):

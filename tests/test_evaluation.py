@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import pytest
-from conftest import REPO_ROOT, run_python
+from conftest import REPO_ROOT, cv2_inpainted, run_python
 
 from tdcnet_jax import evaluation, metrics, visualize
 from tdcnet_jax.data import files
@@ -78,16 +78,6 @@ def batches(data: dict, batch_size: int, with_ids: bool = False):
 def predict_fn(batch):
     """A known 'model': a function of the batch alone."""
     return jnp.asarray(batch["depth_gt"]) * 1.03 + 0.02 * jnp.asarray(batch["rgb"][..., 0])
-
-
-def cv2_inpainted(depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    out = []
-    for d, m in zip(depth, mask):
-        hole = (d <= 0) | m
-        filled = cv2.inpaint(np.where(hole, 0, d).astype(np.float32), hole.astype(np.uint8), 5,
-                             cv2.INPAINT_NS)
-        out.append(np.where(hole, filled, d))
-    return np.stack(out)
 
 
 def as_floats(tree):
