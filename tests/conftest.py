@@ -30,9 +30,13 @@ def xla_flags(devices: int = 1) -> str:
 
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + XLA_TEST_FLAGS).strip()
 
+import cv2  # noqa: E402
 import filelock  # noqa: E402
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+from flax import traverse_util  # noqa: E402
 
 jax.config.update("jax_default_prng_impl", os.environ["JAX_DEFAULT_PRNG_IMPL"])
 
@@ -118,10 +122,6 @@ def random_variables(abstract, seed: int) -> dict:
     """Values of flax's kind for each leaf of ``jax.eval_shape(model.init, ...)``: kernels
     N(0, 1/fan_in), relative-position tables N(0, 0.02^2), norm scales 1, biases 0, running
     mean 0 and variance 1. (No compiled init: its random-number code is slow to compile.)"""
-    import jax.numpy as jnp  # noqa: PLC0415
-    import numpy as np  # noqa: PLC0415
-    from flax import traverse_util  # noqa: PLC0415
-
     rng = np.random.default_rng(seed)
     out = {}
     for path, leaf in traverse_util.flatten_dict(abstract).items():
@@ -141,9 +141,6 @@ def random_variables(abstract, seed: int) -> dict:
 def cv2_inpainted(depth, mask):
     """The inpainting baseline written directly with OpenCV (the tests' reference for
     ``evaluation.inpaint_batch``): (B, H, W) metres, holes = no depth or transparent mask."""
-    import cv2  # noqa: PLC0415
-    import numpy as np  # noqa: PLC0415
-
     out = []
     for d, m in zip(depth, mask):
         hole = (d <= 0) | m

@@ -22,7 +22,8 @@ Dtype = Any
 # the linear layers; PyTorch's defaults elsewhere), so that training from scratch starts where
 # the official code started.
 conv_kernel_init = nn.initializers.variance_scaling(2.0, "fan_out", "normal")  # N(0, 2/(k*k*out))
-linear_kernel_init = nn.initializers.normal(0.02)  # timm trunc_normal_(std=.02), cut at +-2
+# timm trunc_normal_(std=.02) cuts at +-2 absolute, 100 std: in effect N(0, 0.02^2).
+linear_kernel_init = nn.initializers.normal(0.02)
 
 
 def uniform_init(bound: float):
