@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from tdcnet_jax import compiler_options
 from tdcnet_jax.convert import from_torch_state_dict
 from tdcnet_jax.models import TDCNet
 
@@ -57,7 +58,8 @@ def bench_jax(variables, batch, args) -> dict:
     model = TDCNet(dtype=jnp.dtype(args.dtype))
     rgb, depth = make_inputs(batch, args.height, args.width)
     rgb, depth = jax.device_put(rgb), jax.device_put(depth)
-    forward = jax.jit(lambda v, r, d: model.apply(v, r, d, train=False))
+    forward = jax.jit(lambda v, r, d: model.apply(v, r, d, train=False),
+                      compiler_options=compiler_options.for_platform())
     t0 = time.perf_counter()
     compiled = forward.lower(variables, rgb, depth).compile()
     compile_s = time.perf_counter() - t0

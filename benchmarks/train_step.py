@@ -73,7 +73,7 @@ def bench_jax(args) -> dict:
     import jax
 
     from configs.default import get_config
-    from tdcnet_jax import schedules, sharding, train_lib
+    from tdcnet_jax import compiler_options, schedules, sharding, train_lib
     from tdcnet_jax.models import create_model
 
     config = get_config()
@@ -88,7 +88,16 @@ def bench_jax(args) -> dict:
     jax.block_until_ready(state)
     init_s = time.perf_counter() - t0
     n_params = sum(x.size for x in jax.tree.leaves(state.params))
-    step = train_lib.make_train_step(config.loss, mesh=mesh)
+    xla_options = None  # the project's default for the platform
+    if args.xla_cpu_fusions == "xla_default":
+        xla_options = {}
+    elif args.xla_cpu_fusions:
+        xla_options = compiler_options.for_platform(
+            library_fusions=tuple(f"LIBRARY_FUSION_TYPE_{f.upper()}"
+                                  for f in args.xla_cpu_fusions.split(",") if f != "none"))
+    if xla_options is None:
+        xla_options = compiler_options.for_mesh(mesh)
+    step = train_lib.make_train_step(config.loss, mesh=mesh, xla_options=xla_options)
     batch = sharding.host_to_global(synthetic_batch(args.batch, args.height, args.width), mesh)
     beta = np.float32(config.loss.alpha)
 
@@ -109,7 +118,8 @@ def bench_jax(args) -> dict:
                   params=int(n_params), losses=[round(x, 5) for x in losses],
                   peak_rss_mib=peak_rss_mib(), device=str(jax.devices()[0].device_kind),
                   jax_host_memory_retained=bool(retained), minor_page_faults=minor_faults(),
-                  platform=jax.default_backend(), devices=jax.device_count())
+                  platform=jax.default_backend(), devices=jax.device_count(),
+                  xla_options=xla_options)
     stats = jax.devices()[0].memory_stats() or {}
     if "peak_bytes_in_use" in stats:
         result["peak_device_mib"] = stats["peak_bytes_in_use"] / 2**20
@@ -197,6 +207,10 @@ def main() -> None:
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--jax_malloc", default="retain", choices=["retain", "default"],
                    help="retain: host_memory.retain_freed_memory(), as train.py runs")
+    p.add_argument("--xla_cpu_fusions", default="",
+                   help="YNNPACK library fusions on CPU, e.g. 'individual_dot,reduce' or "
+                        "'none'; 'xla_default' compiles with XLA's defaults; empty: the "
+                        "project's (tdcnet_jax.compiler_options)")
     p.add_argument("--official_repo", default=DEFAULT_OFFICIAL,
                    help="official TDCNet checkout or bare mirror; '' skips the torch timing")
     p.add_argument("--torch_steps", type=int, default=4)
@@ -223,7 +237,8 @@ def main() -> None:
           f"{result['img_per_s']:.3f} img/s (median step {result['step_s_median']:.3f} s), "
           f"compile {result['compile_s']:.1f} s, init {result['init_s']:.1f} s, "
           f"peak RSS {result['peak_rss_mib']:.0f} MiB, host memory retained: "
-          f"{result['jax_host_memory_retained']}", flush=True)
+          f"{result['jax_host_memory_retained']}, XLA options {result['xla_options']}",
+          flush=True)
     if args.official_repo:
         try:
             import torch  # noqa: F401, PLC0415

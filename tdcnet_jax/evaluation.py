@@ -43,7 +43,7 @@ import jax
 import ml_collections
 import numpy as np
 
-from tdcnet_jax import checkpointing, metrics, sharding, visualize
+from tdcnet_jax import checkpointing, compiler_options, metrics, sharding, visualize
 from tdcnet_jax.data import builder_class, files, pipeline, sources
 from tdcnet_jax.data.preprocess import cv2  # imported there with the EXR codec enabled
 
@@ -89,13 +89,14 @@ def make_predict_fn(model, variables: Mapping[str, Any],
     def forward(variables, rgb, depth):
         return model.apply(variables, rgb, depth, train=False)
 
+    options = compiler_options.for_mesh(mesh)
     if mesh is None:
-        jitted = jax.jit(forward)
+        jitted = jax.jit(forward, compiler_options=options)
     else:
         variables = sharding.replicate(variables, mesh)
         data = sharding.batch_sharding(mesh)
         jitted = jax.jit(forward, in_shardings=(sharding.replicated_sharding(mesh), data, data),
-                         out_shardings=data)
+                         out_shardings=data, compiler_options=options)
 
     def predict_fn(batch: Batch) -> jax.Array:
         return jitted(variables, batch["rgb"], batch["depth"])

@@ -53,7 +53,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tdcnet_jax import checkpointing, host_memory, visualize
+from tdcnet_jax import checkpointing, compiler_options, host_memory, visualize
 from tdcnet_jax.data import preprocess
 from tdcnet_jax.data.preprocess import cv2  # imported there with the EXR codec enabled
 
@@ -259,7 +259,7 @@ def _jitted_forward(model, depth_norm: float):
         _TRACES[(model, depth_norm, tuple(rgb.shape))] += 1
         return model.apply(variables, rgb, depth, train=False) * jnp.float32(depth_norm)
 
-    return jax.jit(forward)
+    return jax.jit(forward, compiler_options=compiler_options.for_platform())
 
 
 class DepthCompleter:

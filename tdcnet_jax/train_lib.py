@@ -22,7 +22,7 @@ import optax
 from flax import struct
 from flax.training import train_state
 
-from tdcnet_jax import losses, metrics, sharding
+from tdcnet_jax import compiler_options, losses, metrics, sharding
 
 Batch = Mapping[str, jax.Array]
 
@@ -161,14 +161,18 @@ def _as_beta(beta: Any) -> Any:
 
 
 def make_train_step(loss_config: Any, *, mesh: jax.sharding.Mesh | None = None,
-                    donate: bool = True) -> Callable:
+                    donate: bool = True,
+                    xla_options: Mapping[str, Any] | None = None) -> Callable:
     """``train_step(state, batch, beta) -> (state, metrics)`` jitted, the state donated.
 
-    The returned function's ``.jitted`` attribute is the underlying ``jax.jit`` object (for
-    ``lower``, cost analysis, or ``_cache_size()`` to count compilations).
+    ``xla_options``: compiler options, default ``compiler_options.for_mesh(mesh)`` ({} keeps
+    XLA's defaults). The returned function's ``.jitted`` attribute is the underlying ``jax.jit``
+    object (for ``lower``, cost analysis, or ``_cache_size()`` to count compilations).
     """
     step = functools.partial(train_step, loss_config=loss_config)
     kwargs: dict[str, Any] = {"donate_argnums": (0,) if donate else ()}
+    kwargs["compiler_options"] = dict(compiler_options.for_mesh(mesh) if xla_options is None
+                                      else xla_options)
     if mesh is not None:
         rep = sharding.replicated_sharding(mesh)
         kwargs["in_shardings"] = (rep, sharding.batch_sharding(mesh), rep)
@@ -187,8 +191,10 @@ def make_eval_step(loss_config: Any, *, protocol: str = "official",
                    mesh: jax.sharding.Mesh | None = None) -> Callable:
     """``eval_step(state, batch) -> (pred, sums)`` jitted (the state is not donated)."""
     step = functools.partial(eval_step, loss_config=loss_config, protocol=protocol)
+    options = compiler_options.for_mesh(mesh)
     if mesh is None:
-        return jax.jit(step)
+        return jax.jit(step, compiler_options=options)
     rep = sharding.replicated_sharding(mesh)
     data = sharding.batch_sharding(mesh)
-    return jax.jit(step, in_shardings=(rep, data), out_shardings=(data, rep))
+    return jax.jit(step, in_shardings=(rep, data), out_shardings=(data, rep),
+                   compiler_options=options)

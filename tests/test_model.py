@@ -66,44 +66,6 @@ def test_conv_transpose_2x2_equals_flax_conv_transpose():
                                rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("kernel_size,stride,padding", [(3, 1, 1), (3, 2, 1), (7, 2, 3)])
-def test_conv_gradient_by_taps_equals_xla_convolution_gradient(kernel_size, stride, padding):
-    from tdcnet_jax.models.layers import _conv, _conv_tap_gemm_vjp
-
-    x = jax.random.normal(jax.random.PRNGKey(7), (2, 33, 40, 16))
-    kernel = jax.random.normal(jax.random.PRNGKey(8), (kernel_size, kernel_size, 16, 12)) * 0.1
-    out_shape = jax.eval_shape(lambda: _conv(x, kernel, stride, padding)).shape
-    weights = jax.random.normal(jax.random.PRNGKey(9), out_shape)
-
-    def loss(conv_fn):
-        return jax.jit(jax.grad(
-            lambda x, k: jnp.sum(conv_fn(x, k, stride, padding) * weights), (0, 1)))(x, kernel)
-
-    ours, ref = loss(_conv_tap_gemm_vjp), loss(_conv)
-    for a, b in zip(ours, ref, strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.abs(b).max()))
-    # And one tap by hand: dk[ky, kx] = sum over output pixels of the input it saw times g.
-    xp = np.pad(np.asarray(x, np.float64), ((0, 0), (padding,) * 2, (padding,) * 2, (0, 0)))
-    ho, wo = out_shape[1:3]
-    ky, kx = kernel_size - 1, 1
-    seen = xp[:, ky:ky + stride * (ho - 1) + 1:stride, kx:kx + stride * (wo - 1) + 1:stride]
-    np.testing.assert_allclose(ours[1][ky, kx], np.einsum("bhwc,bhwo->co", seen, weights),
-                               rtol=1e-4, atol=1e-4)
-
-
-def test_conv2d_takes_the_tap_gemm_gradient_for_wide_convs_only():
-    from tdcnet_jax.models import layers
-
-    def uses_taps(x_shape, k_shape):
-        x, kernel = jnp.zeros(x_shape), jnp.zeros(k_shape)
-        jaxpr = jax.make_jaxpr(lambda x, k: layers.conv2d(x, k, 1, 1))(x, kernel)
-        return "custom_vjp_call" in str(jaxpr)
-
-    assert uses_taps((8, 120, 160, 152), (3, 3, 152, 152))  # decoder.up4 at 240x320
-    assert not uses_taps((8, 240, 320, 64), (3, 3, 64, 1))  # the 1-channel head conv
-    assert not uses_taps((2, 12, 16, 8), (3, 3, 8, 8))  # a tiny test-size conv
-
-
 def test_batchnorm_follows_pytorch_running_statistics():
     x = jax.random.normal(jax.random.PRNGKey(2), (3, 4, 5, 2)) * 2.0 + 1.0
     bn = BatchNorm(momentum=0.1, epsilon=1e-5)

@@ -3,13 +3,12 @@
 Everything here follows the PyTorch semantics the published weights were trained with (BatchNorm
 running statistics, reflection padding), and is written so that its gradients are fast on every
 XLA backend: XLA:CPU computes the kernel gradient of a ``feature_group_count`` convolution and of a
-strided transposed convolution very slowly, so those two are expressed as slices and einsums, and
-the kernel gradient of the wide convolutions as GEMMs (``conv2d``).
+strided transposed convolution very slowly, so those two are expressed as slices and einsums.
+(The plain convolutions are fast on CPU when compiled with ``tdcnet_jax.compiler_options``.)
 """
 
 from __future__ import annotations
 
-import functools
 from typing import Any
 
 import flax.linen as nn
@@ -98,66 +97,14 @@ def conv(features: int, kernel: int, *, stride: int = 1, padding: int | None = N
     return Conv2d(features, kernel, stride, pad, use_bias, dtype=dtype, name=name)
 
 
-def _conv(x: jax.Array, kernel: jax.Array, stride: int, padding: int) -> jax.Array:
+def conv2d(x: jax.Array, kernel: jax.Array, stride: int = 1, padding: int = 0) -> jax.Array:
+    """NHWC x HWIO convolution with zero padding ``padding`` on every side.
+
+    x: (B, H, W, C); kernel: (k, k, C, O) -> (B, H', W', O).
+    """
     return jax.lax.conv_general_dilated(x, kernel, (stride, stride),
                                         ((padding, padding), (padding, padding)),
                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
-
-
-def _kernel_grad_by_taps(x: jax.Array, g: jax.Array, k: int, stride: int,
-                         padding: int) -> jax.Array:
-    """Kernel gradient of a conv as one GEMM per tap: dk[ky, kx] = (x shifted by (ky, kx))^T g.
-
-    x: (B, H, W, C); g: (B, Ho, Wo, O), the output gradient -> (k, k, C, O). The output gradient
-    is transposed once to (O, B*Ho*Wo) so that every GEMM contracts over its left operand's minor
-    axis and its right operand's major one, the layouts XLA:CPU's dot runs fastest without
-    copies.
-    """
-    ho, wo, out = g.shape[1], g.shape[2], g.shape[3]
-    xp = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
-    g_t = g.reshape(-1, out).T
-    taps = [g_t @ xp[:, ky:ky + stride * (ho - 1) + 1:stride,
-                     kx:kx + stride * (wo - 1) + 1:stride].reshape(-1, x.shape[-1])
-            for ky in range(k) for kx in range(k)]
-    return jnp.stack(taps).reshape(k, k, out, -1).transpose(0, 1, 3, 2)
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
-def _conv_tap_gemm_vjp(x, kernel, stride, padding):
-    return _conv(x, kernel, stride, padding)
-
-
-def _conv_tap_gemm_fwd(x, kernel, stride, padding):
-    return _conv(x, kernel, stride, padding), (x, kernel)
-
-
-def _conv_tap_gemm_bwd(stride, padding, residuals, g):
-    x, kernel = residuals
-    dx = jax.vjp(lambda x: _conv(x, kernel, stride, padding), x)[1](g)[0]
-    dk = _kernel_grad_by_taps(x, g, kernel.shape[0], stride, padding).astype(kernel.dtype)
-    return dx, dk
-
-
-_conv_tap_gemm_vjp.defvjp(_conv_tap_gemm_fwd, _conv_tap_gemm_bwd)
-
-
-def conv2d(x: jax.Array, kernel: jax.Array, stride: int = 1, padding: int = 0) -> jax.Array:
-    """NHWC x HWIO convolution with zero padding.
-
-    On XLA:CPU the kernel gradient of a convolution is several times slower than its forward
-    pass; there, for kernels larger than 1x1 with >= 8 input and output channels and >= 1e8
-    multiply-adds, it is computed as one GEMM per tap instead (``_kernel_grad_by_taps``;
-    measured 1.1-4x faster than XLA's on every such conv of the full-size model, slower on the
-    1-channel ones; small convs keep XLA's gradient, whose program compiles faster). Other
-    backends use XLA's own convolution gradients.
-    """
-    b, h, w, _ = x.shape
-    k, _, c, o = kernel.shape
-    multiply_adds = b * (h // stride) * (w // stride) * k * k * c * o
-    if (jax.default_backend() == "cpu" and k > 1 and c >= 8 and o >= 8
-            and multiply_adds >= 100_000_000):
-        return _conv_tap_gemm_vjp(x, kernel, stride, padding)
-    return _conv(x, kernel, stride, padding)
 
 
 class Conv2d(nn.Module):
