@@ -11,7 +11,8 @@ same-machine ratio. The last line printed is a JSON object with ``img_per_s``.
 
 Each measurement runs in its own fresh process, one after the other: JAX as train.py runs it
 (``tdcnet_jax.host_memory.retain_freed_memory()``; ``--jax_malloc default`` leaves glibc and
-dispatch as they are), torch as the official code runs (default malloc) and, with
+dispatch as they are; the step compiled with ``tdcnet_jax.compiler_options``, which
+``--xla_cpu_fusions`` overrides), torch as the official code runs (default malloc) and, with
 ``--torch_malloc both``, torch again with the same glibc settings as ours
 (``host_memory.keep_freed_heap()``), so that neither side's figure owes anything to the other's
 allocator settings.
