@@ -6,8 +6,8 @@ convolutions are faster. Measured on a 2-core VM, batch 8:
 
 - 3x3 conv 152 -> 152 at 120x160: forward 647 ms with YNNPACK, 297 ms with Eigen; forward plus
   both gradients 2949 ms vs 649 ms.
-- the full train step at 240x320 (``benchmarks/train_step.py``): 14.5 s -> 12.0 s per step, and
-  peak memory 12.2 -> 7.9 GiB.
+- the full train step at 240x320 (``benchmarks/train_step.py``, median of 5 steps, the same
+  hour): 38.6 s per step with XLA's default options, 14.8 s with these.
 
 So on CPU the library fusions are chosen explicitly (``CPU_LIBRARY_FUSIONS``), without
 convolutions. The options are per compilation (``jax.jit(..., compiler_options=...)``): they
