@@ -148,3 +148,13 @@ def cv2_inpainted(depth, mask):
                              cv2.INPAINT_NS)
         out.append(np.where(hole, filled, d))
     return np.stack(out)
+
+
+# The slowest files first: pytest-xdist's loadfile scheduling hands files out in collection
+# order, and one of these started last would leave the other worker idle for minutes.
+SLOWEST_FILES = ("test_train.py", "test_ablation_configs.py", "test_train_lib.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    items.sort(key=lambda item: (SLOWEST_FILES.index(item.path.name)
+                                 if item.path.name in SLOWEST_FILES else len(SLOWEST_FILES)))
