@@ -16,7 +16,7 @@ pytestmark = pytest.mark.skipif(
     reason="the settings are glibc's")
 
 # A jitted function with a few hundred MiB of XLA scratch space (the cumsum and its input are
-# intermediates, not outputs), run 5 times; prints the minor page faults of runs 3-5, the
+# intermediates, not outputs), run 8 times; prints the minor page faults of runs 3-8, the
 # scratch size in 4 KiB pages and what retain_freed_memory() returned.
 PROBE = textwrap.dedent("""
     import json, resource
@@ -29,7 +29,7 @@ PROBE = textwrap.dedent("""
     for _ in range(2):  # glibc may place the second run's block past an output left in its way
         f(x).block_until_ready()
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    for _ in range(3):
+    for _ in range(6):
         f(x).block_until_ready()
     faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
     print(json.dumps(dict(applied=applied, faults=faults, scratch_pages=scratch // 4096,
@@ -52,9 +52,11 @@ def test_retained_scratch_memory_is_not_faulted_in_again():
     pages = default["scratch_pages"]
     assert pages > 50_000  # the probe has the scratch space it is meant to have
     # Without the settings every run maps fresh scratch memory and faults all of it in again.
-    assert default["faults"] > pages, default
-    # With them, the three later runs together fault in under a tenth of one run's scratch.
-    assert retained["faults"] < pages // 10, retained
+    assert default["faults"] > 4 * pages, default
+    # With them the six later runs together fault in at most about one run's scratch: glibc may
+    # still move the block once, past a small allocation left in its way (seen in CI), never
+    # again after that.
+    assert retained["faults"] < 1.5 * pages, retained
 
 
 def test_changes_nothing_once_the_cpu_client_exists():
