@@ -18,11 +18,12 @@ dispatch as they are; the step compiled with ``tdcnet_jax.compiler_options``, wh
 allocator settings.
 
 Memory: the JAX figures include XLA's buffer assignment of the step (``memory_analysis()``:
-arguments, outputs, aliased (donated) bytes, temp), the RSS after compiling and before the first
-step; ``--trim_after_compile`` returns the compiler's freed heap to the system first
-(``host_memory.release_free_memory()``). ``--remat POLICY`` sets ``config.model.remat``;
-``--compile_only`` stops after compiling (e.g. ``--height 720 --width 1280 --batch 2``).
-``--onednn`` adds XLA's oneDNN convolution fusion to the compiler options.
+arguments, outputs, aliased (donated) bytes, temp) and the RSS after compiling, before the first
+step (``host_memory.retain_freed_memory()`` returns the compiler's freed heap to the system after
+each compile). ``--remat POLICY`` sets ``config.model.remat``; ``--compile_only`` stops after
+compiling (e.g. ``--height 720 --width 1280 --batch 2``). ``--onednn`` adds XLA's oneDNN
+convolution fusion to the compiler options and ``--xla_option KEY=VALUE`` any option, e.g.
+``xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_DEFAULT`` for XLA's default scheduler.
 """
 
 from __future__ import annotations
@@ -103,13 +104,17 @@ def bench_jax(args) -> dict:
     if args.xla_cpu_fusions == "xla_default":
         xla_options = {}
     elif args.xla_cpu_fusions:
-        xla_options = compiler_options.for_platform(
-            library_fusions=tuple(f"LIBRARY_FUSION_TYPE_{f.upper()}"
-                                  for f in args.xla_cpu_fusions.split(",") if f != "none"))
+        fusions = tuple(f"LIBRARY_FUSION_TYPE_{f.upper()}"
+                        for f in args.xla_cpu_fusions.split(",") if f != "none")
+        xla_options = compiler_options.for_platform(memory_optimized=True,
+                                                    library_fusions=fusions)
     if xla_options is None:
-        xla_options = compiler_options.for_mesh(mesh)
+        xla_options = compiler_options.for_mesh(mesh, memory_optimized=True)
     if args.onednn:
         xla_options = {**xla_options, **compiler_options.ONEDNN_CONV_OPTION}
+    for option in args.xla_option:
+        key, _, value = option.partition("=")
+        xla_options = {**xla_options, key: {"true": True, "false": False}.get(value, value)}
     step = train_lib.make_train_step(config.loss, mesh=mesh, xla_options=xla_options)
     batch = sharding.host_to_global(example_batch(args.batch, args.height, args.width), mesh)
     beta = np.float32(config.loss.alpha)
@@ -119,9 +124,6 @@ def bench_jax(args) -> dict:
     compile_s = time.perf_counter() - t0
     xla_memory = xla_memory_mib(compiled)
     rss_after_compile = current_rss_mib()
-    if args.trim_after_compile:
-        host_memory.release_free_memory()
-    rss_after_trim = current_rss_mib()
     if args.compile_only:
         return dict(compile_s=compile_s, xla_memory_mib=xla_memory, remat=args.remat,
                     peak_rss_mib=peak_rss_mib(), device=str(jax.devices()[0].device_kind),
@@ -144,7 +146,7 @@ def bench_jax(args) -> dict:
                   jax_host_memory_retained=bool(retained), minor_page_faults=minor_faults(),
                   platform=jax.default_backend(), devices=jax.device_count(),
                   xla_options=xla_options, xla_memory_mib=xla_memory, remat=args.remat,
-                  rss_after_compile_mib=rss_after_compile, rss_after_trim_mib=rss_after_trim,
+                  rss_after_compile_mib=rss_after_compile,
                   peak_rss_before_steps_mib=peak_before_steps)
     stats = jax.devices()[0].memory_stats() or {}
     if "peak_bytes_in_use" in stats:
@@ -231,8 +233,6 @@ def main() -> None:
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
     p.add_argument("--remat", default="none",
                    help="config.model.remat: per-block rematerialisation policy")
-    p.add_argument("--trim_after_compile", action="store_true",
-                   help="host_memory.release_free_memory() between compile and the first step")
     p.add_argument("--compile_only", action="store_true",
                    help="compile and print XLA's memory analysis only (no steps, no torch)")
     p.add_argument("--steps", type=int, default=5, help="timed steps after warm-up")
@@ -245,6 +245,9 @@ def main() -> None:
                         "project's (tdcnet_jax.compiler_options)")
     p.add_argument("--onednn", action="store_true",
                    help="add XLA's oneDNN convolution fusion (compiler_options.ONEDNN_CONV_OPTION)")
+    p.add_argument("--xla_option", action="append", default=[], metavar="KEY=VALUE",
+                   help="one more compiler option for the JAX step, e.g. "
+                        "xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_DEFAULT (repeatable)")
     p.add_argument("--official_repo", default=DEFAULT_OFFICIAL,
                    help="official TDCNet checkout or bare mirror; '' skips the torch timing")
     p.add_argument("--torch_steps", type=int, default=4)

@@ -10,6 +10,16 @@ convolutions. The options are per compilation (``jax.jit(..., compiler_options=.
 change nothing else in the process, and a researcher's own ``jax.jit`` can pass
 ``for_platform("cpu")`` to get the same. They are left out when ``XLA_FLAGS`` already sets the
 YNNPACK fusions (the user's choice wins) and when this jaxlib does not know them.
+
+Train steps (``memory_optimized=True``, as ``train_lib.make_train_step`` asks) also get
+XLA:CPU's memory-optimized instruction scheduler (``CPU_MEMORY_SCHEDULER``). The default
+(concurrency-optimized) scheduler starts work as early as it can, so that independent thunks run
+side by side: in a train step that keeps transposed copies of activations alive from the forward
+pass on, and with ``config.model.remat`` it hoists every block's recomputation to the start of
+the backward pass, where all of them are alive at once and rematerialisation saves nothing.
+(``benchmarks/train_step.py`` prints XLA's buffer assignment and the step time with either
+scheduler; the README's "Speed on CPU" has the figures.) The forward keeps the default
+scheduler, which is the faster at batch 1.
 """
 
 from __future__ import annotations
@@ -24,32 +34,39 @@ import jax.numpy as jnp
 YNN_FUSION_OPTION = "xla_cpu_experimental_ynn_fusion_type"
 # XLA's default list is INDIVIDUAL_DOT, INDIVIDUAL_CONVOLUTION, REDUCE; this drops convolutions.
 CPU_LIBRARY_FUSIONS = ("LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT", "LIBRARY_FUSION_TYPE_REDUCE")
-# XLA's oneDNN library fusion for convolutions (measured against the above on the whole model by
-# benchmarks/cpu_deployment.py --onednn and benchmarks/train_step.py --onednn; not adopted).
+CPU_MEMORY_SCHEDULER = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}
+# XLA's oneDNN library fusion for convolutions, for benchmarks/cpu_deployment.py --onednn and
+# benchmarks/train_step.py --onednn. Not adopted: jaxlib 0.10.2 accepts the option, but no
+# convolution of the model ends up in a oneDNN fusion (same compiled code, same timings).
 ONEDNN_CONV_OPTION = {
     "xla_cpu_experimental_onednn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION"}
 
 
 def for_platform(platform: str | None = None,
-                 library_fusions: tuple[str, ...] | None = None) -> dict[str, Any]:
+                 library_fusions: tuple[str, ...] | None = None, *,
+                 memory_optimized: bool = False) -> dict[str, Any]:
     """The compiler options for computations on ``platform`` (default: JAX's default backend).
 
-    ``library_fusions`` overrides ``CPU_LIBRARY_FUSIONS`` (an empty tuple: no YNNPACK at all).
-    Returns {} off CPU, when ``XLA_FLAGS`` sets the option, or when jaxlib rejects it.
+    On CPU: the YNNPACK fusion list (``library_fusions`` overrides ``CPU_LIBRARY_FUSIONS``; an
+    empty tuple: no YNNPACK at all), plus ``CPU_MEMORY_SCHEDULER`` with ``memory_optimized``.
+    {} off CPU. Each option is left out when ``XLA_FLAGS`` sets it (the user's choice wins) or
+    when this jaxlib rejects it.
     """
     platform = platform or jax.default_backend()
-    if platform != "cpu" or YNN_FUSION_OPTION in os.environ.get("XLA_FLAGS", ""):
+    if platform != "cpu":
         return {}
     fusions = CPU_LIBRARY_FUSIONS if library_fusions is None else tuple(library_fusions)
-    options = {YNN_FUSION_OPTION: ",".join(fusions)}
-    return options if _accepted(tuple(options.items())) else {}
+    candidates = {YNN_FUSION_OPTION: ",".join(fusions),
+                  **(CPU_MEMORY_SCHEDULER if memory_optimized else {})}
+    flags = os.environ.get("XLA_FLAGS", "")
+    return {key: value for key, value in candidates.items()
+            if key not in flags and _accepted(((key, value),))}
 
 
-def for_mesh(mesh: jax.sharding.Mesh | None) -> dict[str, Any]:
+def for_mesh(mesh: jax.sharding.Mesh | None, *, memory_optimized: bool = False) -> dict[str, Any]:
     """``for_platform`` of the mesh's devices (of the default backend without a mesh)."""
-    if mesh is None:
-        return for_platform()
-    return for_platform(mesh.devices.flat[0].platform)
+    platform = None if mesh is None else mesh.devices.flat[0].platform
+    return for_platform(platform, memory_optimized=memory_optimized)
 
 
 @functools.cache

@@ -13,6 +13,10 @@ What it changes, for the whole process:
 - glibc ``mallopt``: no ``mmap`` for large blocks in the main heap (``M_MMAP_MAX = 0``) and no
   trimming of freed heap memory (``M_TRIM_THRESHOLD`` = max). The process keeps its peak heap
   size until it exits.
+- after every XLA compilation, the compiler's freed memory goes back to the system
+  (``release_free_memory``, from a ``jax.monitoring`` listener on the backend-compile event):
+  with trimming off it would otherwise stay resident under the step's scratch space, which then
+  comes on top of it at the first step.
 - ``jax_cpu_enable_async_dispatch = False``: the CPU backend runs a computation on the calling
   (main) thread, whose allocations come from the main heap; worker threads' heaps are capped at
   64 MiB by glibc and always ``mmap`` blocks larger than that. A jitted call then returns when
@@ -57,8 +61,18 @@ def retain_freed_memory() -> bool:
     if _backends_started() or not keep_freed_heap():
         return False
     jax.config.update("jax_cpu_enable_async_dispatch", False)
+    jax.monitoring.register_event_duration_secs_listener(_trim_after_compile)
     _applied = True
     return True
+
+
+_BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
+
+
+def _trim_after_compile(event: str, duration_secs: float, **kwargs) -> None:
+    # Called synchronously when a backend compile ends, before the executable first runs.
+    if event == _BACKEND_COMPILE_EVENT:
+        release_free_memory()
 
 
 def keep_freed_heap() -> bool:

@@ -171,14 +171,16 @@ def make_train_step(loss_config: Any, *, mesh: jax.sharding.Mesh | None = None,
                     xla_options: Mapping[str, Any] | None = None) -> Callable:
     """``train_step(state, batch, beta) -> (state, metrics)`` jitted, the state donated.
 
-    ``xla_options``: compiler options, default ``compiler_options.for_mesh(mesh)`` ({} keeps
-    XLA's defaults). The returned function's ``.jitted`` attribute is the underlying ``jax.jit``
-    object (for ``lower``, cost analysis, or ``_cache_size()`` to count compilations).
+    ``xla_options``: compiler options, default ``compiler_options.for_mesh(mesh,
+    memory_optimized=True)`` ({} keeps XLA's defaults). The returned function's ``.jitted``
+    attribute is the underlying ``jax.jit`` object (for ``lower``, cost analysis, or
+    ``_cache_size()`` to count compilations).
     """
     step = functools.partial(train_step, loss_config=loss_config)
     kwargs: dict[str, Any] = {"donate_argnums": (0,) if donate else ()}
-    kwargs["compiler_options"] = dict(compiler_options.for_mesh(mesh) if xla_options is None
-                                      else xla_options)
+    if xla_options is None:
+        xla_options = compiler_options.for_mesh(mesh, memory_optimized=True)
+    kwargs["compiler_options"] = dict(xla_options)
     if mesh is not None:
         rep = sharding.replicated_sharding(mesh)
         kwargs["in_shardings"] = (rep, sharding.batch_sharding(mesh), rep)

@@ -59,6 +59,12 @@ def test_options_yield_to_xla_flags_other_platforms_and_unknown_values(monkeypat
         "cpu", library_fusions=("LIBRARY_FUSION_TYPE_NO_SUCH_THING",)) == {}
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_experimental_ynn_fusion_type=+eltwise")
     assert compiler_options.for_platform("cpu") == {}
+    # Each option yields on its own: the scheduler stays when only the fusions are set.
+    assert (compiler_options.for_platform("cpu", memory_optimized=True)
+            == compiler_options.CPU_MEMORY_SCHEDULER)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_DEFAULT")
+    assert (compiler_options.for_platform("cpu", memory_optimized=True)
+            == {compiler_options.YNN_FUSION_OPTION: ",".join(compiler_options.CPU_LIBRARY_FUSIONS)})
 
 
 def test_the_jitted_steps_compile_with_the_options(monkeypatch):
@@ -79,5 +85,7 @@ def test_the_jitted_steps_compile_with_the_options(monkeypatch):
     # The eval forward, for a model no other test builds (its jitted function is cached).
     inference.make_forward_fn(create_model(decoder_features=40))
     train_lib.make_train_step(cfg.loss, xla_options={})
-    expected = compiler_options.for_platform("cpu")
-    assert seen == [expected, expected, {}]
+    train = compiler_options.for_platform("cpu", memory_optimized=True)
+    assert train == {**compiler_options.for_platform("cpu"),
+                     **compiler_options.CPU_MEMORY_SCHEDULER}
+    assert seen == [train, compiler_options.for_platform("cpu"), {}]

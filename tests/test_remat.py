@@ -59,3 +59,29 @@ def test_remat_option_is_checked_and_configurable():
         create_model(get_config().model, remat="sometimes")
     assert create_model(get_config().model).remat == "none"
     assert create_model(get_config().model, remat="nothing_saveable").remat == "nothing_saveable"
+
+
+def _train_step_temp_bytes(remat: str, memory_optimized: bool) -> int:
+    from tdcnet_jax import compiler_options, schedules
+
+    config = get_config()
+    model = create_model(**TINY, remat=remat)
+    tx, lr_fn = schedules.create_optimizer(config.optim, steps_per_epoch=10)
+    state = jax.eval_shape(lambda: train_lib.create_train_state(
+        model, tx, jax.random.PRNGKey(0), (64, 64), lr_fn=lr_fn))
+    batch = {k: jax.ShapeDtypeStruct(v.shape, v.dtype)
+             for k, v in make_batch(seed=5, b=4, h=64, w=64).items()}
+    options = compiler_options.for_platform("cpu", memory_optimized=memory_optimized)
+    step = train_lib.make_train_step(config.loss, xla_options=options)
+    compiled = step.jitted.lower(state, batch, np.float32(0.1)).compile()
+    return compiled.memory_analysis().temp_size_in_bytes
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU's scheduler option")
+def test_remat_shrinks_the_train_step_with_the_memory_optimized_schedule():
+    # XLA's buffer assignment, not a measurement: with the scheduler train_lib picks on CPU each
+    # recomputation waits for its block's backward pass, so fewer activations are alive at once
+    # (XLA's default scheduler hoists all of them to the start of the backward pass).
+    plain = _train_step_temp_bytes("none", memory_optimized=True)
+    rematted = _train_step_temp_bytes("nothing_saveable", memory_optimized=True)
+    assert rematted < 0.8 * plain, (rematted, plain)

@@ -91,6 +91,25 @@ def shifted_window_mask(hp: int, wp: int, window_size: int, shift: int) -> np.nd
     return np.where(diff != 0, MASK_VALUE, 0.0).astype(np.float32)
 
 
+@jax.custom_jvp
+def softmax(logits: jax.Array) -> jax.Array:
+    """Softmax over the last axis whose derivative needs only its output.
+
+    The same values as ``jax.nn.softmax``; autodiff of that (without the ``jax_softmax_custom_jvp``
+    flag) keeps both ``exp(x - max)`` and the result for the backward pass, two attention-sized
+    arrays per block, where this rule keeps the result alone.
+    """
+    unnormalized = jnp.exp(logits - jax.lax.stop_gradient(logits.max(-1, keepdims=True)))
+    return unnormalized / unnormalized.sum(-1, keepdims=True)
+
+
+@softmax.defjvp
+def _softmax_jvp(primals, tangents):
+    (logits,), (logits_dot,) = primals, tangents
+    y = softmax(logits)
+    return y, y * (logits_dot - jnp.sum(y * logits_dot, -1, keepdims=True))
+
+
 class WindowAttention(nn.Module):
     """Multi-head self-attention inside each window, with a learned relative position bias.
 
@@ -119,7 +138,7 @@ class WindowAttention(nn.Module):
         logits = logits + bias.transpose(2, 0, 1)
         if mask is not None:
             logits = logits + mask[:, :, None]
-        attn = jax.nn.softmax(logits, axis=-1).astype(self.dtype)
+        attn = softmax(logits).astype(self.dtype)
         out = jnp.einsum("...hqk,...khd->...qhd", attn, v).reshape(*x.shape[:-1], c)
         return linear(c, self.dtype, "proj")(out)
 
