@@ -94,7 +94,7 @@ def test_bf16_train_step_loss_and_gradients_close_to_float32_fixture(ref_cases_d
     fro = (diff / norm) ** 0.5
     print(f"bf16 vs float32 fixture: loss {abs(float(value) - want_loss) / want_loss:.2e} "
           f"relative, gradients {fro:.2e} (Frobenius, relative, all parameters)")
-    # Measured 5.97e-2 (loss 3.8e-3): above the 5e-2 the issue asks for. The bound here is the
-    # measured state with a margin; bf16 cotangents entering each train-mode BatchNorm (whose
-    # backward subtracts their batch mean) limit what bf16 compute reaches on this fixture.
-    assert fro < 7e-2
+    # The issue's bound. The float32 depth conv of the head (models/decoder.py, DepthHead)
+    # is what brings it within: with that conv in bf16 its bias gradient, summed over every
+    # pixel in bf16, alone exceeds the bound.
+    assert fro < 5e-2

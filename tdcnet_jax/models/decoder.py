@@ -73,7 +73,8 @@ class Decoder(nn.Module):
 
 
 class DepthHead(nn.Module):
-    """(B, H, W, C) -> non-negative depth (B, H, W, 1)."""
+    """(B, H, W, C) -> non-negative depth (B, H, W, 1), float32 (its last conv computes in
+    float32 for any ``dtype``)."""
 
     bn_eps_quirk: bool = True
     dtype: Dtype = jnp.float32
@@ -84,6 +85,10 @@ class DepthHead(nn.Module):
         y, b = conv(c, 3, dtype=self.dtype, name="conv1")(x, return_bias=True)
         eps = float(c) if self.bn_eps_quirk else 1e-5
         y = nn.relu(BatchNorm(epsilon=eps, dtype=self.dtype, name="bn")(y, train, b))
-        y = conv(1, 3, dtype=self.dtype, name="conv2")(y)
+        # The depth itself in float32 whatever the compute dtype (a 64 -> 1 conv, a negligible
+        # share of the FLOPs): in bf16 the prediction is rounded to about 3 digits, and the
+        # gradient of this conv's bias, a sum over every pixel of loss gradients of both signs,
+        # is accumulated in bf16; the latter dominated the bf16 gradient error on the fixture.
+        y = conv(1, 3, dtype=jnp.float32, name="conv2")(y)
         self.sow("intermediates", "pre_relu", y)
         return nn.relu(y)
