@@ -21,15 +21,25 @@ import numpy as np
 
 PRECISIONS = {"f32": "f32", "bf16": "bf16", "auto": None}
 METADATA_KEY = "tdcnet_jax"  # the exporter's metadata_props entry (JSON)
+MISSING = ("the OpenVINO backend needs the openvino package: pip install -e \".[openvino]\" in "
+           "the tdcnet_jax checkout (or pip install 'tdcnet_jax[openvino]')")
 
 
 def _openvino():
     try:
         import openvino  # noqa: PLC0415
     except ImportError as e:
-        raise ImportError("the OpenVINO backend needs openvino: pip install "
-                          "'tdcnet_jax[openvino]'") from e
+        raise ImportError(MISSING) from e
     return openvino
+
+
+def available() -> bool:
+    """Whether openvino can be imported (checked before any work by the predict CLI)."""
+    try:
+        _openvino()
+    except ImportError:
+        return False
+    return True
 
 
 class OpenVINOModel:
@@ -47,7 +57,12 @@ class OpenVINOModel:
         self.precision = precision
         self.device = device
         self._core = ov.Core()
-        self._model = self._core.read_model(self.path)
+        try:
+            self._model = self._core.read_model(self.path)
+        except RuntimeError:  # OpenVINO's reader raises a multi-line C++ trace
+            raise ValueError(f"{path}: OpenVINO cannot read it as a model (damaged, cut short or "
+                             f"not an ONNX file); write it again with python -m "
+                             f"tdcnet_jax.export") from None
         names = sorted(p.get_any_name() for p in self._model.inputs)
         if names != ["depth", "rgb"]:
             raise ValueError(f"{path}: inputs {names}; expected 'rgb' and 'depth' (a model "
@@ -80,9 +95,9 @@ class OpenVINOModel:
 
     @property
     def execution_precision(self) -> str:
-        """The precision OpenVINO chose (of the last compiled batch size), e.g. "bf16"."""
+        """The precision OpenVINO chose (of the first compiled batch size), e.g. "bf16"."""
         compiled = next(iter(self._compiled.values()), None) or self.compiled(1)
-        return str(compiled.get_property("INFERENCE_PRECISION_HINT"))
+        return compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name()
 
     def __call__(self, rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """rgb (B, H, W, 3) in [0, 1], depth (B, H, W) / depth_norm -> (B, H, W) float32."""

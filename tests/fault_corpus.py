@@ -345,6 +345,14 @@ def cases(fx: dict) -> list[Case]:
     add("prepare", "--data_dir is a file", PREPARE + [
         "--dataset", "synthetic", "--data_dir", str(fx["a_file"]), "--num_scenes", "2"],
         [str(fx["a_file"])], unchanged=[fx["a_file"]])
+
+    # ---- predict --backend (last, so that the rows above keep their numbers)
+    add("predict", "--precision bf16 with --backend jax", PREDICT + [
+        "--ckpt", str(fx["single"]), *predict, "--out", str(out / "p8.png"), "--precision",
+        "bf16"], ["--precision bf16", "--backend openvino"], absent=[out / "p8.png"])
+    add("predict", "--backend openvino on a checkpoint, not an exported model", PREDICT + [
+        "--ckpt", str(fx["single"]), *predict, "--out", str(out / "p9.png"), "--backend",
+        "openvino"], ["no model.onnx", "python -m tdcnet_jax.export"], absent=[out / "p9.png"])
     return c
 
 

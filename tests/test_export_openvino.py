@@ -1,6 +1,7 @@
 """The ONNX export (``tdcnet_jax.export``) run by OpenVINO (``tdcnet_jax.openvino_runtime``)
-against the JAX model: tiny variants of every building block, the CLI round trip, and the full
-official-size model on the parity fixture.
+against the JAX model: tiny variants of every building block, the CLI round trip, the predict
+CLI's ``--backend openvino`` in each of its modes, and the full official-size model on the parity
+fixture.
 
 Errors are max |ours - jax| / max |jax|. float32 must match to 1e-4; bf16 (the CPU's bf16 units
 where it has them) to 5e-2 of the output range.
@@ -15,6 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import IN_CI, random_variables
+from test_bags import read_topic, write_bag
+from test_predict import synthetic_frame, write_gray, write_rgb
 
 from tdcnet_jax.models import TDCNet, create_model, model_config_dict
 
@@ -32,6 +35,7 @@ from tdcnet_jax.export import tdcnet_to_onnx  # noqa: E402
 from tdcnet_jax.export.__main__ import main as export_main  # noqa: E402
 from tdcnet_jax.openvino_runtime import OpenVINOModel  # noqa: E402
 from tdcnet_jax.predict import DepthCompleter  # noqa: E402
+from tdcnet_jax.predict.cli import main as predict_main  # noqa: E402
 
 TINY = dict(embed_dim=8, depths=(2, 2, 1, 1), num_heads=(1, 2, 1, 1), window_size=4,
             decoder_features=16, stem_features=8)
@@ -40,6 +44,12 @@ TINY = dict(embed_dim=8, depths=(2, 2, 1, 1), num_heads=(1, 2, 1, 1), window_siz
 def rel_err(ours, ref) -> float:
     ref = np.asarray(ref, np.float64)
     return float(np.abs(np.asarray(ours, np.float64) - ref).max() / np.abs(ref).max())
+
+
+def range_err(ours, ref) -> float:
+    """max |ours - ref| / (max ref - min ref)."""
+    ref = np.asarray(ref, np.float64)
+    return float(np.abs(np.asarray(ours, np.float64) - ref).max() / (ref.max() - ref.min()))
 
 
 def inputs(b, h, w, seed=0):
@@ -102,15 +112,30 @@ def test_tiny_export_matches_jax(tmp_path, options, hw):
             assert rel_err(OpenVINOModel(path, precision)(rgb[:1], depth[:1]), ref[:1]) < tol
 
 
-def test_export_cli_writes_a_self_describing_model(tmp_path, capsys):
+@pytest.fixture(scope="module")
+def tiny_ckpt(tmp_path_factory):
+    """(model, variables, config, checkpoint folder): TINY at 64 x 80, depth range [0.1, 4] m,
+    depth_norm 2."""
     model = create_model(**TINY)
-    hw = (64, 80)
-    variables = tiny_variables(model, *hw, seed=2)
+    variables = tiny_variables(model, 64, 80, seed=0)  # output > 0 on every test frame
     config = {"model": model_config_dict(model),
-              "data": {"image_size": list(hw), "depth_min": 0.1, "depth_max": 4.0,
+              "data": {"image_size": [64, 80], "depth_min": 0.1, "depth_max": 4.0,
                        "depth_norm": 2.0}}
-    ckpt = checkpointing.save_model(tmp_path / "ckpt", variables, config)
+    ckpt = checkpointing.save_model(tmp_path_factory.mktemp("tiny") / "ckpt", variables, config)
+    return model, variables, config, ckpt
 
+
+@pytest.fixture(scope="module")
+def exported(tiny_ckpt, tmp_path_factory):
+    """``tiny_ckpt`` written by the export CLI: exported/model.onnx."""
+    out = tmp_path_factory.mktemp("exported") / "model.onnx"
+    assert export_main(["--ckpt", str(tiny_ckpt[3]), "--out", str(out)]) == 0
+    return out
+
+
+def test_export_cli_writes_a_self_describing_model(tiny_ckpt, exported, tmp_path, capsys):
+    model, variables, config, ckpt = tiny_ckpt
+    hw = (64, 80)
     bad = tmp_path / "out" / "model.txt"
     assert export_main(["--ckpt", str(ckpt), "--out", str(bad)]) == 2
     assert "expected a file name ending in .onnx" in capsys.readouterr().err
@@ -119,8 +144,8 @@ def test_export_cli_writes_a_self_describing_model(tmp_path, capsys):
                         str(tmp_path / "m.onnx")]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
 
-    out = tmp_path / "out" / "model.onnx"
-    assert export_main(["--ckpt", str(ckpt), "--out", str(out)]) == 0
+    out = exported
+    assert out.stat().st_size > 0 and not out.with_name(out.name + ".part").exists()
     runner = OpenVINOModel(out, "f32")
     assert runner.image_size == hw
     assert runner.metadata["depth_norm"] == 2.0
@@ -141,6 +166,82 @@ def test_export_cli_writes_a_self_describing_model(tmp_path, capsys):
     want = jx(frame_rgb, frame_depth, depth_scale=0.001)
     got = ov(frame_rgb, frame_depth, depth_scale=0.001)
     assert got.shape == (50, 70) and rel_err(got, want) < 1e-4
+
+
+def _predict(argv, mode, out):
+    """Runs the predict CLI (status 0): the completed depths (metres) it wrote to ``out``."""
+    assert predict_main(argv) == 0
+    if mode == "bag":
+        msgs = read_topic(out, "/camera/completed_depth/image_raw")
+        depths = [np.frombuffer(bytes(m.data), "<f4").reshape(m.height, m.width)
+                  for _, m in msgs]
+    else:
+        depths = [np.load(p) for p in sorted(out.glob("*.npy"))]
+    return depths
+
+
+@pytest.mark.parametrize("mode", ["frame", "folders", "bag"])
+def test_predict_cli_openvino_backend_matches_jax(tiny_ckpt, exported, tmp_path, capsys, mode):
+    if mode == "bag":  # three 12 x 16 frames (ROS 2)
+        inputs = ["--bag", str(write_bag(tmp_path / "in", ros1=False))]
+    else:  # rendered D435 views of two sizes (folders: three frames, batches of 2)
+        frames = [synthetic_frame(s, hw) for s, hw in ((3, (60, 80)), (4, (45, 61)), (5, (60, 80)))]
+        for sub in ("rgb", "depth"):
+            (tmp_path / sub).mkdir()
+        for i, f in enumerate(frames[:1] if mode == "frame" else frames):
+            write_rgb(tmp_path / "rgb" / f"{i}.png", f["rgb"])
+            write_gray(tmp_path / "depth" / f"{i}.png", f["depth"])
+        name = "0.png" if mode == "frame" else ""  # the file, or the folder
+        inputs = ["--rgb", str(tmp_path / "rgb" / name), "--depth", str(tmp_path / "depth" / name),
+                  "--batch_size", "2"]
+
+    def run(name, *flags):
+        out = tmp_path / name
+        if mode != "bag":
+            out.mkdir()
+        depths = _predict([*flags, *inputs, "--out", str(out)], mode, out)
+        return depths, capsys.readouterr().out
+
+    ref, text = run("jax", "--ckpt", str(tiny_ckpt[3]))
+    assert f"backend jax on {jax.default_backend()}, precision f32 (the checkpoint's" in text
+    assert len(ref) == (1 if mode == "frame" else 3)
+    ref_all = np.concatenate([np.nan_to_num(d).ravel() for d in ref])
+    assert ref_all.std() > 0.02 * ref_all.max()  # an output that varies, not a constant
+    model = exported.parent if mode == "folders" else exported  # the folder or the file
+    errors = {}
+    for precision, tol in (("f32", 1e-4), ("bf16", 5e-2)):
+        got, text = run(precision, "--ckpt", str(model), "--backend", "openvino",
+                        "--precision", precision)
+        line = next(x for x in text.splitlines() if x.startswith("backend openvino"))
+        assert f"(--precision {precision}" in line and str(exported) in line, line
+        ran = line.split("precision ")[1].split()[0]
+        assert ran == precision or f"{precision} asked" in line, line  # bf16 on a CPU without
+        assert [d.shape for d in got] == [d.shape for d in ref]
+        err = range_err(np.concatenate([np.nan_to_num(d).ravel() for d in got]), ref_all)
+        errors[f"{precision} (ran {ran})"] = f"{err:.1e}"
+        assert err < tol, (precision, err)
+    print(f"predict --backend openvino vs jax, {mode}: {errors} of the output range")
+
+
+def test_predict_cli_refuses_what_openvino_cannot_run(tiny_ckpt, exported, tmp_path, capsys):
+    (tmp_path / "frames").mkdir()
+    frame = synthetic_frame(3, (30, 40))
+    frames = ["--rgb", str(write_rgb(tmp_path / "frames" / "rgb.png", frame["rgb"])),
+              "--depth", str(write_gray(tmp_path / "frames" / "depth.png", frame["depth"]))]
+    cut = tmp_path / "cut.onnx"
+    cut.write_bytes(exported.read_bytes()[:5000])
+    before = sorted(tmp_path.rglob("*"))
+    for flags, words in (
+            (["--backend", "openvino", "--ckpt", str(tiny_ckpt[3])],  # a JAX checkpoint
+             ["no model.onnx in this folder", "python -m tdcnet_jax.export"]),
+            (["--backend", "openvino", "--ckpt", str(cut)],
+             [str(cut), "OpenVINO cannot read it", "python -m tdcnet_jax.export"]),
+            (["--ckpt", str(exported)], ["an exported model", "--backend openvino"])):
+        assert predict_main([*flags, *frames, "--out", str(tmp_path / "c.png")]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith("error: "), err
+        assert all(w in err for w in words), err
+    assert sorted(tmp_path.rglob("*")) == before
 
 
 def test_export_refuses_what_it_cannot_mirror():
@@ -167,7 +268,7 @@ def test_full_model_on_the_parity_fixture(ref_cases_dir, tmp_path):
     f32 = OpenVINOModel(path, "f32")(rgb, depth)
     assert rel_err(f32, ref) < 1e-4
     bf16 = OpenVINOModel(path, "bf16")(rgb, depth)
-    err = float(np.abs(bf16 - ref).max() / (ref.max() - ref.min()))
+    err = range_err(bf16, ref)
     print(f"exported full model vs JAX: f32 {rel_err(f32, ref):.2e} (of max), bf16 {err:.2e} "
           f"(of the output range)")
     assert err < 5e-2, err

@@ -428,6 +428,53 @@ def test_cli_refuses_bad_input_and_writes_nothing(ckpt, frame, tmp_path, capsys,
     assert sorted(p.name for p in tmp_path.rglob("*")) == before  # nothing written anywhere
 
 
+def _status(argv) -> int:
+    """main's exit status, also where argparse's one-line error exits (SystemExit)."""
+    try:
+        return main(argv)
+    except SystemExit as stop:
+        return stop.code
+
+
+@pytest.mark.parametrize("flags, words", [
+    (["--precision", "bf16"], ["--precision bf16 is OpenVINO's", "--backend openvino"]),
+    (["--precision", "f32"], ["--precision f32 is OpenVINO's", "--backend openvino"]),
+    (["--backend", "openvino", "--step", "1"], ["--step", "one set of weights"]),
+    (["--backend", "openvino", "--step", "1", "--bag", "in.bag"], ["--step", "one set of weights"]),
+], ids=["bf16_jax", "f32_jax", "step_openvino", "step_openvino_bag"])
+def test_cli_refuses_backend_flags_that_do_not_go_together(ckpt, frame, tmp_path, capsys, flags,
+                                                            words):
+    write_rgb(tmp_path / "rgb.png", frame["rgb"])
+    write_gray(tmp_path / "depth.png", frame["depth"])
+    inputs = ([] if "--bag" in flags else
+              ["--rgb", str(tmp_path / "rgb.png"), "--depth", str(tmp_path / "depth.png")])
+    before = sorted(tmp_path.rglob("*"))
+    assert _status(["--ckpt", str(ckpt), *inputs, "--out", str(tmp_path / "c.png"),
+                    *flags]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: "), err
+    assert all(w in err for w in words), err
+    assert sorted(tmp_path.rglob("*")) == before
+
+
+@pytest.mark.parametrize("mode", ["frame", "bag"])
+def test_cli_openvino_backend_without_openvino_names_the_extra(ckpt, frame, tmp_path, capsys,
+                                                               monkeypatch, mode):
+    monkeypatch.setitem(sys.modules, "openvino", None)  # what `import openvino` meets uninstalled
+    write_rgb(tmp_path / "rgb.png", frame["rgb"])
+    write_gray(tmp_path / "depth.png", frame["depth"])
+    inputs = (["--rgb", str(tmp_path / "rgb.png"), "--depth", str(tmp_path / "depth.png"),
+               "--out", str(tmp_path / "c.png")] if mode == "frame"
+              else ["--bag", str(tmp_path / "in.bag"), "--out", str(tmp_path / "out.bag")])
+    before = sorted(tmp_path.rglob("*"))
+    # checked before the model path (a JAX checkpoint here) or any input is looked at
+    assert main(["--ckpt", str(ckpt), "--backend", "openvino", *inputs]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: "), err
+    assert 'needs the openvino package: pip install -e ".[openvino]"' in err, err
+    assert sorted(tmp_path.rglob("*")) == before
+
+
 def test_cli_exit_status_in_a_subprocess(ckpt, frame, tmp_path):
     rgb = write_rgb(tmp_path / "rgb.png", frame["rgb"])
     broken = tmp_path / "broken.png"

@@ -22,7 +22,8 @@ CPU deployment without JAX compute: ``DepthCompleter.from_checkpoint(path, backe
 runs a model exported by ``python -m tdcnet_jax.export`` (``path``: the .onnx file, or a folder
 holding ``model.onnx``) with OpenVINO (``tdcnet_jax.openvino_runtime``; ``precision`` "bf16"
 uses the CPU's bf16 units), with the same steps around it; the image size, depth range and
-depth_norm come from the exported file.
+depth_norm come from the exported file. On the command line: ``--backend openvino --precision
+bf16``.
 """
 
 from __future__ import annotations
@@ -105,6 +106,21 @@ class DepthCompleter:
         self.depth_norm = float(meta["depth_norm"])
         self._runner = runner
         return self
+
+    @property
+    def backend(self) -> str:
+        """What runs the model: "jax" or "openvino"."""
+        return "jax" if self._runner is None else "openvino"
+
+    @property
+    def precision(self) -> str:
+        """The precision the model computes in: OpenVINO's choice for the CPU (compiling the
+        model for batch 1 if nothing is compiled yet), or the JAX model's dtype; "f32", "bf16"
+        or "f16"."""
+        if self._runner is not None:
+            return self._runner.execution_precision
+        name = jnp.dtype(getattr(self.model, "dtype", jnp.float32)).name
+        return {"float32": "f32", "bfloat16": "bf16", "float16": "f16"}.get(name, name)
 
     @property
     def traces(self) -> dict[tuple[int, ...], int]:

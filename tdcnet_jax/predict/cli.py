@@ -4,6 +4,8 @@
     python -m tdcnet_jax.predict --ckpt DIR --rgb rgb/ --depth depth/ --out out/ \\
         --depth_scale l515 --intrinsics camera.json
     python -m tdcnet_jax.predict --ckpt DIR --bag recording.bag --out completed.bag
+    python -m tdcnet_jax.predict --backend openvino --precision bf16 --ckpt exported/model.onnx \\
+        --rgb A.png --depth B.png --out C.png
 
 Inputs as in ``tdcnet_jax.predict.frames``. Every input is read and checked before anything is
 written; bad input ends with one ``error: ...`` line and exit status 2 (``tdcnet_jax.cli``).
@@ -29,6 +31,13 @@ completed into a new bag of the same kind (``tdcnet_jax.bags``; needs the ``[ros
 The compiled model is kept in JAX's persistent compilation cache (``--compile_cache``, default
 ``$JAX_COMPILATION_CACHE_DIR`` or ``~/.cache/tdcnet_jax/jax_cache``): the first run says
 "compiling..." once, later runs with the same checkpoint and batch size load it.
+
+``--backend openvino`` (every mode; needs the ``[openvino]`` extra, checked before anything is
+read): ``--ckpt`` is then a model exported by ``python -m tdcnet_jax.export`` (the .onnx file or a
+folder holding ``model.onnx``), run by OpenVINO on the CPU at ``--precision`` f32 (default) or
+bf16 (the CPU's bf16 units, AMX or AVX512-BF16, where it has them). ``--precision`` is OpenVINO's
+inference precision only: with ``--backend jax`` it is refused, as the JAX model computes in the
+checkpoint's own ``model.dtype``. The backend and the precision that ran are printed.
 """
 
 from __future__ import annotations
@@ -39,9 +48,18 @@ import pathlib
 import sys
 from collections.abc import Sequence
 
+import jax
 import numpy as np
 
-from tdcnet_jax import checkpointing, cli, compile_cache, host_memory, progress, visualize
+from tdcnet_jax import (
+    checkpointing,
+    cli,
+    compile_cache,
+    host_memory,
+    openvino_runtime,
+    progress,
+    visualize,
+)
 from tdcnet_jax.data import camera, preprocess
 from tdcnet_jax.predict import DepthCompleter, completer_options
 from tdcnet_jax.predict.frames import (
@@ -59,6 +77,9 @@ from tdcnet_jax.predict.frames import (
 )
 
 PREVIEW_SUFFIX = "_preview.png"
+BACKENDS = ("jax", "openvino")
+PRECISIONS = ("f32", "bf16")  # OpenVINO's INFERENCE_PRECISION_HINT
+EXPORTED_NAME = "model.onnx"  # what --backend openvino looks for in a --ckpt folder
 
 
 @dataclasses.dataclass(frozen=True)
@@ -173,8 +194,19 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                     "completed depth as a 16-bit PNG in the input's units (mm for float-metre "
                     "input), a colourised preview beside it and, with --intrinsics, a .ply.")
     parser.add_argument("--ckpt", required=True,
-                        help="model checkpoint, checkpoints/ folder or training workdir")
-    parser.add_argument("--step", type=int, default=None, help="training step (default latest)")
+                        help="model checkpoint, checkpoints/ folder or training workdir; with "
+                             "--backend openvino the exported model (.onnx file or a folder "
+                             "holding model.onnx)")
+    parser.add_argument("--step", type=int, default=None,
+                        help="training step (default latest; --backend jax)")
+    parser.add_argument("--backend", default="jax", choices=BACKENDS,
+                        help="jax (default): the checkpoint run by JAX; openvino: a model "
+                             "exported by python -m tdcnet_jax.export, run by OpenVINO on the "
+                             "CPU (needs the [openvino] extra)")
+    parser.add_argument("--precision", default=None, choices=PRECISIONS,
+                        help="OpenVINO's inference precision, --backend openvino only: f32 "
+                             "(default, the JAX model's numbers) or bf16 (the CPU's bf16 units, "
+                             "AMX or AVX512-BF16: faster, less precise)")
     parser.add_argument("--rgb", help="colour image (8-bit, 3 channels) or folder")
     parser.add_argument("--depth",
                         help="raw depth registered to the colour image: 16-bit PNG in sensor "
@@ -202,9 +234,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--ply_upsampling", default="nearest", choices=["nearest", "edge_aware"],
                         help="model size -> frame size for the .ply (never blends two surfaces)")
     parser.add_argument("--compile_cache", default=None,
-                        help="folder of JAX's persistent compilation cache (default "
-                             "$JAX_COMPILATION_CACHE_DIR or ~/.cache/tdcnet_jax/jax_cache; "
-                             "'none' to disable)")
+                        help="folder of JAX's persistent compilation cache, --backend jax "
+                             "(default $JAX_COMPILATION_CACHE_DIR or "
+                             "~/.cache/tdcnet_jax/jax_cache; 'none' to disable)")
     bag = parser.add_argument_group("--bag mode (tdcnet_jax.bags)")
     bag.add_argument("--color_topic", default=None)
     bag.add_argument("--depth_topic", default=None)
@@ -238,6 +270,13 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         parser.error("--mask is only used with --keep_measured")
     if args.batch_size < 1:
         parser.error(f"--batch_size {args.batch_size}: expected >= 1")
+    if args.backend == "jax" and args.precision is not None:
+        parser.error(f"--precision {args.precision} is OpenVINO's inference precision: give it "
+                     f"with --backend openvino (the JAX backend computes in the checkpoint's "
+                     f"model.dtype)")
+    if args.backend == "openvino" and args.step is not None:
+        parser.error("--step picks a training step of a JAX checkpoint; an exported model "
+                     "(--backend openvino) holds one set of weights")
     return args
 
 
@@ -299,9 +338,59 @@ def _say_scale(frame: Frame, source: str, said: set) -> None:
         print(text)
 
 
-def _warm(completer: DepthCompleter, batch_size: int, cache) -> None:
-    with compile_cache.announce(lambda line: print(line, flush=True), cache):
-        completer.warmup((batch_size,))
+def _exported_file(ckpt: str) -> pathlib.Path | None:
+    """The exported model ``ckpt`` names (the file, or a folder's model.onnx), or None."""
+    path = pathlib.Path(ckpt)
+    file = path / EXPORTED_NAME if path.is_dir() else path
+    return file if file.is_file() and file.suffix.lower() == ".onnx" else None
+
+
+def check_backend(args: argparse.Namespace) -> None:
+    """What --backend needs, before any input is read or output written: openvino installed
+    and --ckpt an exported model; jax: --ckpt not an .onnx file (a folder may hold both)."""
+    exported = _exported_file(args.ckpt)
+    if args.backend == "jax":
+        if exported is not None and not pathlib.Path(args.ckpt).is_dir():
+            raise InputError(f"--ckpt {args.ckpt}: an exported model; run it with --backend "
+                             f"openvino, or give the checkpoint it came from")
+        return
+    if not openvino_runtime.available():
+        raise InputError(openvino_runtime.MISSING)
+    if exported is None:
+        path = pathlib.Path(args.ckpt)
+        what = (f"no {EXPORTED_NAME} in this folder" if path.is_dir() else
+                "not an .onnx file" if path.exists() else "no such file or folder")
+        raise InputError(f"--ckpt {args.ckpt}: {what}; --backend openvino runs a model "
+                         f"exported by python -m tdcnet_jax.export --ckpt CHECKPOINT --out "
+                         f"exported/{EXPORTED_NAME}")
+
+
+def load_completer(args: argparse.Namespace) -> DepthCompleter:
+    """The model --backend names (``check_backend`` first); reads it, compiles nothing."""
+    if args.backend == "jax":
+        return DepthCompleter.from_checkpoint(args.ckpt, args.step)
+    try:
+        return DepthCompleter.from_checkpoint(_exported_file(args.ckpt), backend="openvino",
+                                              precision=args.precision or "f32")
+    except (FileNotFoundError, ValueError) as e:  # OpenVINOModel's one-line messages
+        raise InputError(str(e)) from None
+
+
+def _warm(completer: DepthCompleter, args: argparse.Namespace, cache) -> None:
+    """Compiles the model for the batch size, then says which backend and precision run."""
+    if completer.backend == "jax":
+        with compile_cache.announce(lambda line: print(line, flush=True), cache):
+            completer.warmup((args.batch_size,))
+        print(f"backend jax on {jax.default_backend()}, precision {completer.precision} (the "
+              f"checkpoint's model.dtype)", flush=True)
+        return
+    completer.warmup((args.batch_size,))
+    asked = args.precision or "f32"
+    ran = completer.precision
+    source = f"--precision {args.precision}" if args.precision else "the default"
+    note = "" if ran == asked else f"; {asked} asked, this CPU has no {asked} units"
+    print(f"backend openvino on the CPU, precision {ran} ({source}{note}; "
+          f"{_exported_file(args.ckpt)})", flush=True)
 
 
 def run_bag(args: argparse.Namespace, cache) -> None:
@@ -312,8 +401,8 @@ def run_bag(args: argparse.Namespace, cache) -> None:
              if args.depth_scale is not None else None)
     src, dst = pathlib.Path(args.bag), pathlib.Path(args.out)
     bags.check_output(src, dst)
-    completer = DepthCompleter.from_checkpoint(args.ckpt, args.step)
-    _warm(completer, args.batch_size, cache)
+    completer = load_completer(args)
+    _warm(completer, args, cache)
     print(f"depth scale of 16-bit depth: {scale or bags.DEFAULT_MM:g} m per unit ("
           + ("from --depth_scale" if scale else "REP 118 millimetres; pass --depth_scale "
              "if the driver differs") + "); 32FC1 depth is metres")
@@ -338,11 +427,20 @@ def run_bag(args: argparse.Namespace, cache) -> None:
 
 def run(args: argparse.Namespace) -> None:
     """Validates every input, then completes and writes every frame (InputError on bad input)."""
-    cache = compile_cache.enable(compile_cache.resolve_dir(args.compile_cache))
+    check_backend(args)
+    cache = None
+    if args.backend == "jax":
+        cache = compile_cache.enable(compile_cache.resolve_dir(args.compile_cache))
     if args.bag is not None:
         run_bag(args, cache)
         return
-    data = completer_options(checkpointing.load_config(args.ckpt, args.step), args.ckpt)
+    completer = None
+    if args.backend == "jax":  # only the config: inputs are checked before the weights load
+        data = completer_options(checkpointing.load_config(args.ckpt, args.step), args.ckpt)
+        depth_range = (data["depth_min"], data["depth_max"])
+    else:  # the range is in the exported file
+        completer = load_completer(args)
+        depth_range = completer.depth_range
     cam = parse_camera(args.intrinsics) if args.intrinsics else None
     depth_scale, source = _scale_source(args, cam)
     preview_range = _preview_range(args.preview_range)
@@ -351,15 +449,15 @@ def run(args: argparse.Namespace) -> None:
     color_order = "bgr" if args.bgr else "rgb"
     jobs = plan_jobs(args.rgb, args.depth, args.out, args.mask)
     check_outputs(jobs, k is not None)
-    depth_range = (data["depth_min"], data["depth_max"])
     for job in jobs:  # every frame is read and checked before anything is written
         frame = load_frame(job, depth_scale, depth_range, color_order)
         if k is not None:
             check_intrinsics(k, frame.hw, str(job.rgb))
 
-    completer = DepthCompleter.from_checkpoint(args.ckpt, args.step)
+    if completer is None:
+        completer = load_completer(args)
     jobs[0].out.parent.mkdir(parents=True, exist_ok=True)
-    _warm(completer, args.batch_size, cache)
+    _warm(completer, args, cache)
     said: set = set()
     # (no bar over the checks above: wrong input must end with its one error line alone)
     with progress.bar(total=len(jobs), desc="predict", unit="frame",
