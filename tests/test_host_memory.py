@@ -69,3 +69,39 @@ def test_changes_nothing_once_the_cpu_client_exists():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          timeout=300, env=dict(os.environ, TDCNET_RETAIN_HOST_MEMORY="1"))
     assert out.stdout.split() == ["False", "True"]
+
+
+def test_freed_heap_goes_back_to_the_system_after_each_compile():
+    # A 256 MiB block freed into the retained heap stays resident until the next XLA compile,
+    # whose end trims the heap; running a compiled function again trims nothing.
+    code = textwrap.dedent("""
+        import ctypes, json
+        from tdcnet_jax import host_memory
+        host_memory.retain_freed_memory()
+        import jax, jax.numpy as jnp
+        def rss_mib():
+            with open("/proc/self/status") as f:
+                return next(int(l.split()[1]) for l in f if l.startswith("VmRSS:")) / 1024
+        trims = []
+        real = host_memory.release_free_memory
+        host_memory.release_free_memory = lambda: trims.append(1) or real()
+        f = jax.jit(lambda x: jnp.sin(x) * 2)
+        x = jnp.ones(1000)
+        f(x).block_until_ready()
+        libc = ctypes.CDLL(None)
+        libc.malloc.restype = ctypes.c_void_p
+        block = libc.malloc(256 * 2**20)
+        ctypes.memset(block, 1, 256 * 2**20)
+        libc.free(ctypes.c_void_p(block))
+        freed, before = rss_mib(), len(trims)
+        f(x).block_until_ready()  # cached: no compile
+        cached = len(trims) - before
+        jax.jit(lambda x: jnp.cos(x) + 1)(x).block_until_ready()
+        print(json.dumps(dict(freed=freed, after=rss_mib(), cached=cached,
+                              compiled=len(trims) - before)))
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         timeout=300, env=dict(os.environ, TDCNET_RETAIN_HOST_MEMORY="1"))
+    figures = json.loads(out.stdout.strip().splitlines()[-1])
+    assert figures["cached"] == 0 and figures["compiled"] >= 1, figures
+    assert figures["freed"] - figures["after"] > 200, figures
