@@ -22,8 +22,9 @@ arguments, outputs, aliased (donated) bytes, temp) and the RSS after compiling, 
 step (``host_memory.retain_freed_memory()`` returns the compiler's freed heap to the system after
 each compile). ``--remat POLICY`` sets ``config.model.remat``; ``--compile_only`` stops after
 compiling (e.g. ``--height 720 --width 1280 --batch 2``). ``--onednn`` adds XLA's oneDNN
-convolution fusion to the compiler options and ``--xla_option KEY=VALUE`` any option, e.g.
-``xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_DEFAULT`` for XLA's default scheduler.
+convolution fusion to the compiler options and ``--xla_option KEY=VALUE`` any option.
+``--cpu_train_schedule memory_optimized`` compiles with XLA:CPU's memory-optimized scheduler
+(train.py's ``config.cpu_train_schedule``; its default "auto" picks it with ``--remat``).
 """
 
 from __future__ import annotations
@@ -90,6 +91,8 @@ def bench_jax(args) -> dict:
     config = get_config()
     config.model.dtype = args.dtype
     config.model.remat = args.remat
+    config.cpu_train_schedule = args.cpu_train_schedule
+    memory_optimized = train_lib.memory_optimized_schedule(config)  # as train.py compiles it
     model = create_model(config.model)
     tx, lr_fn = schedules.create_optimizer(config.optim, steps_per_epoch=1000)
     mesh = sharding.create_mesh()
@@ -106,10 +109,10 @@ def bench_jax(args) -> dict:
     elif args.xla_cpu_fusions:
         fusions = tuple(f"LIBRARY_FUSION_TYPE_{f.upper()}"
                         for f in args.xla_cpu_fusions.split(",") if f != "none")
-        xla_options = compiler_options.for_platform(memory_optimized=True,
+        xla_options = compiler_options.for_platform(memory_optimized=memory_optimized,
                                                     library_fusions=fusions)
     if xla_options is None:
-        xla_options = compiler_options.for_mesh(mesh, memory_optimized=True)
+        xla_options = compiler_options.for_mesh(mesh, memory_optimized=memory_optimized)
     if args.onednn:
         xla_options = {**xla_options, **compiler_options.ONEDNN_CONV_OPTION}
     for option in args.xla_option:
@@ -233,6 +236,10 @@ def main() -> None:
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
     p.add_argument("--remat", default="none",
                    help="config.model.remat: per-block rematerialisation policy")
+    p.add_argument("--cpu_train_schedule", default="auto",
+                   choices=["auto", "default", "memory_optimized"],
+                   help="config.cpu_train_schedule: XLA:CPU's scheduler for the step (auto: the "
+                        "memory-optimized one with --remat, as train.py)")
     p.add_argument("--compile_only", action="store_true",
                    help="compile and print XLA's memory analysis only (no steps, no torch)")
     p.add_argument("--steps", type=int, default=5, help="timed steps after warm-up")

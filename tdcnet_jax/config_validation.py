@@ -82,6 +82,7 @@ _CHECKS: dict[str, Callable[[Any], str | None]] = {
     "keep_checkpoints": _int_at_least(1),
     "num_eval_pictures": _int_at_least(0),
     "eval_protocol": _one_of("official", "full"),
+    "cpu_train_schedule": _one_of("auto", "default", "memory_optimized"),
     "data.image_size": _ints(2, MIN_IMAGE_SIDE),
     "data.depth_min": _number(0.0),
     "data.depth_max": _number(0.0, low_open=True),

@@ -166,20 +166,31 @@ def _as_beta(beta: Any) -> Any:
     return np.asarray(beta, np.float32)
 
 
+def memory_optimized_schedule(config: Any) -> bool:
+    """Whether the train step compiles with XLA:CPU's memory-optimized scheduler
+    (``config.cpu_train_schedule``; "auto": when ``config.model.remat`` is set)."""
+    choice = config.get("cpu_train_schedule", "auto")
+    if choice == "auto":
+        return config.model.get("remat", "none") != "none"
+    return choice == "memory_optimized"
+
+
 def make_train_step(loss_config: Any, *, mesh: jax.sharding.Mesh | None = None,
                     donate: bool = True,
-                    xla_options: Mapping[str, Any] | None = None) -> Callable:
+                    xla_options: Mapping[str, Any] | None = None,
+                    memory_optimized_schedule: bool = False) -> Callable:
     """``train_step(state, batch, beta) -> (state, metrics)`` jitted, the state donated.
 
     ``xla_options``: compiler options, default ``compiler_options.for_mesh(mesh,
-    memory_optimized=True)`` ({} keeps XLA's defaults). The returned function's ``.jitted``
-    attribute is the underlying ``jax.jit`` object (for ``lower``, cost analysis, or
-    ``_cache_size()`` to count compilations).
+    memory_optimized=memory_optimized_schedule)`` ({} keeps XLA's defaults). The returned
+    function's ``.jitted`` attribute is the underlying ``jax.jit`` object (for ``lower``, cost
+    analysis, or ``_cache_size()`` to count compilations).
     """
     step = functools.partial(train_step, loss_config=loss_config)
     kwargs: dict[str, Any] = {"donate_argnums": (0,) if donate else ()}
     if xla_options is None:
-        xla_options = compiler_options.for_mesh(mesh, memory_optimized=True)
+        xla_options = compiler_options.for_mesh(mesh,
+                                                memory_optimized=memory_optimized_schedule)
     kwargs["compiler_options"] = dict(xla_options)
     if mesh is not None:
         rep = sharding.replicated_sharding(mesh)

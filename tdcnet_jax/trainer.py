@@ -184,7 +184,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
             f" (init_from {init_from} is not used: resuming the run in {workdir} wins)"
             if init_from else ""), flush=True)
 
-    train_step = train_lib.make_train_step(config.loss, mesh=mesh)
+    train_step = train_lib.make_train_step(
+        config.loss, mesh=mesh,
+        memory_optimized_schedule=train_lib.memory_optimized_schedule(config))
     writer = MetricWriter(workdir)
     step = int(jax.device_get(state.step)) + int(jax.device_get(state.skipped_steps))
     if step != train_loader.next_batch:

@@ -6,7 +6,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tdcnet_jax import compiler_options
+from configs.default import get_config
+from tdcnet_jax import compiler_options, train_lib
 from tdcnet_jax.models.layers import conv2d
 
 
@@ -68,8 +69,7 @@ def test_options_yield_to_xla_flags_other_platforms_and_unknown_values(monkeypat
 
 
 def test_the_jitted_steps_compile_with_the_options(monkeypatch):
-    from configs.default import get_config
-    from tdcnet_jax import inference, train_lib
+    from tdcnet_jax import inference
     from tdcnet_jax.models import create_model
 
     seen = []
@@ -82,10 +82,24 @@ def test_the_jitted_steps_compile_with_the_options(monkeypatch):
     monkeypatch.setattr(train_lib.jax, "jit", recording_jit)
     cfg = get_config()
     train_lib.make_train_step(cfg.loss)
+    train_lib.make_train_step(cfg.loss, memory_optimized_schedule=True)
     # The eval forward, for a model no other test builds (its jitted function is cached).
     inference.make_forward_fn(create_model(decoder_features=40))
     train_lib.make_train_step(cfg.loss, xla_options={})
-    train = compiler_options.for_platform("cpu", memory_optimized=True)
-    assert train == {**compiler_options.for_platform("cpu"),
-                     **compiler_options.CPU_MEMORY_SCHEDULER}
-    assert seen == [train, compiler_options.for_platform("cpu"), {}]
+    plain = compiler_options.for_platform("cpu")
+    smaller = compiler_options.for_platform("cpu", memory_optimized=True)
+    assert smaller == {**plain, **compiler_options.CPU_MEMORY_SCHEDULER}
+    assert seen == [plain, smaller, plain, {}]
+
+
+def test_train_schedule_follows_the_config():
+    config = get_config()
+    assert not train_lib.memory_optimized_schedule(config)  # "auto" without remat
+    config.model.remat = "nothing_saveable"
+    assert train_lib.memory_optimized_schedule(config)  # remat saves nothing without it on CPU
+    config.cpu_train_schedule = "default"
+    assert not train_lib.memory_optimized_schedule(config)
+    config.model.remat = "none"
+    config.cpu_train_schedule = "memory_optimized"
+    assert train_lib.memory_optimized_schedule(config)
+

@@ -99,6 +99,10 @@ def get_config() -> ml_collections.ConfigDict:
     config.optim.lr_gamma = 0.1
 
     config.batch_size = 16  # global batch, over all devices and hosts
+    # XLA:CPU's instruction scheduler for the train step (no effect on GPU/TPU): "auto" = the
+    # memory-optimized one when model.remat is set (without it remat saves nothing on CPU), else
+    # XLA's default; "memory_optimized" = a smaller peak memory, a slower step; "default".
+    config.cpu_train_schedule = "auto"
     config.eval_batch_size = 16
     config.num_epochs = 40
     config.log_every_steps = 50
