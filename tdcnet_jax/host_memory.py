@@ -13,8 +13,9 @@ What it changes, for the whole process:
 - glibc ``mallopt``: no ``mmap`` for large blocks in the main heap (``M_MMAP_MAX = 0``) and no
   trimming of freed heap memory (``M_TRIM_THRESHOLD`` = max). The process keeps its peak heap
   size until it exits.
-- after every XLA compilation, the compiler's freed memory goes back to the system
-  (``release_free_memory``, from a ``jax.monitoring`` listener on the backend-compile event):
+- after every XLA compilation of at least ``TRIM_MIN_COMPILE_SECS``, the compiler's freed memory
+  goes back to the system (``release_free_memory``, from a ``jax.monitoring`` listener on the
+  backend-compile event):
   with trimming off it would otherwise stay resident under the step's scratch space, which then
   comes on top of it at the first step.
 - ``jax_cpu_enable_async_dispatch = False``: the CPU backend runs a computation on the calling
@@ -67,11 +68,14 @@ def retain_freed_memory() -> bool:
 
 
 _BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
+# Only compiles this long are followed by a trim: a step's compile frees gigabytes, the many
+# small ones (eager ops) free little, and a trim makes the heap's next growth fault in again.
+TRIM_MIN_COMPILE_SECS = 1.0
 
 
 def _trim_after_compile(event: str, duration_secs: float, **kwargs) -> None:
     # Called synchronously when a backend compile ends, before the executable first runs.
-    if event == _BACKEND_COMPILE_EVENT:
+    if event == _BACKEND_COMPILE_EVENT and duration_secs >= TRIM_MIN_COMPILE_SECS:
         release_free_memory()
 
 

@@ -73,11 +73,13 @@ def test_changes_nothing_once_the_cpu_client_exists():
 
 def test_freed_heap_goes_back_to_the_system_after_each_compile():
     # A 256 MiB block freed into the retained heap stays resident until the next XLA compile,
-    # whose end trims the heap; running a compiled function again trims nothing.
+    # whose end trims the heap; running a compiled function again trims nothing, nor does a
+    # compile shorter than the threshold (the threshold is lowered here to cover a small one).
     code = textwrap.dedent("""
         import ctypes, json
         from tdcnet_jax import host_memory
         host_memory.retain_freed_memory()
+        host_memory.TRIM_MIN_COMPILE_SECS = 1e9
         import jax, jax.numpy as jnp
         def rss_mib():
             with open("/proc/self/status") as f:
@@ -96,12 +98,15 @@ def test_freed_heap_goes_back_to_the_system_after_each_compile():
         freed, before = rss_mib(), len(trims)
         f(x).block_until_ready()  # cached: no compile
         cached = len(trims) - before
+        jax.jit(lambda x: jnp.tan(x) - 1)(x).block_until_ready()  # a compile below the threshold
+        short = len(trims) - before
+        host_memory.TRIM_MIN_COMPILE_SECS = 0.0
         jax.jit(lambda x: jnp.cos(x) + 1)(x).block_until_ready()
-        print(json.dumps(dict(freed=freed, after=rss_mib(), cached=cached,
+        print(json.dumps(dict(freed=freed, after=rss_mib(), cached=cached, short=short,
                               compiled=len(trims) - before)))
     """)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          timeout=300, env=dict(os.environ, TDCNET_RETAIN_HOST_MEMORY="1"))
     figures = json.loads(out.stdout.strip().splitlines()[-1])
-    assert figures["cached"] == 0 and figures["compiled"] >= 1, figures
+    assert figures["cached"] == 0 and figures["short"] == 0 and figures["compiled"] >= 1, figures
     assert figures["freed"] - figures["after"] > 200, figures
