@@ -49,6 +49,15 @@ def completer_options(checkpoint_config: Mapping[str, Any], where: str) -> dict:
     return {key: data[key] for key in ("image_size", "depth_min", "depth_max", "depth_norm")}
 
 
+EXPORTED_NAME = "model.onnx"  # what an exported model's folder holds
+
+
+def exported_file(path) -> pathlib.Path:
+    """The file of an exported model ``path`` names: ``path`` itself, or a folder's model.onnx."""
+    path = pathlib.Path(path)
+    return path / EXPORTED_NAME if path.is_dir() else path
+
+
 class DepthCompleter:
     """A TDCNet with the resizing and range rules of the checkpoint it was trained with.
 
@@ -90,8 +99,7 @@ class DepthCompleter:
     def from_exported(cls, path, precision: str = "auto") -> DepthCompleter:
         """An exported model (``python -m tdcnet_jax.export``: the .onnx file or a folder
         holding ``model.onnx``) run by OpenVINO; precision "f32", "bf16" or "auto"."""
-        path = pathlib.Path(path)
-        file = path / "model.onnx" if path.is_dir() else path
+        file = exported_file(path)
         runner = openvino_runtime.OpenVINOModel(file, precision)
         meta = runner.metadata
         missing = [k for k in ("depth_min", "depth_max", "depth_norm") if k not in meta]

@@ -61,7 +61,7 @@ from tdcnet_jax import (
     visualize,
 )
 from tdcnet_jax.data import camera, preprocess
-from tdcnet_jax.predict import DepthCompleter, completer_options
+from tdcnet_jax.predict import EXPORTED_NAME, DepthCompleter, completer_options, exported_file
 from tdcnet_jax.predict.frames import (
     DEPTH_SUFFIXES,
     MASK_SUFFIXES,
@@ -79,7 +79,6 @@ from tdcnet_jax.predict.frames import (
 PREVIEW_SUFFIX = "_preview.png"
 BACKENDS = ("jax", "openvino")
 PRECISIONS = ("f32", "bf16")  # OpenVINO's INFERENCE_PRECISION_HINT
-EXPORTED_NAME = "model.onnx"  # what --backend openvino looks for in a --ckpt folder
 
 
 @dataclasses.dataclass(frozen=True)
@@ -280,28 +279,27 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     return args
 
 
-def _preview_range(text: str | None) -> tuple[float, float] | None:
+def _metres_range(flag: str, text: str | None, *,
+                  non_negative: bool) -> tuple[float, float] | None:
+    """``MIN,MAX`` in metres from ``flag``'s text (None if not given), InputError otherwise."""
     if text is None:
         return None
     try:
         lo, hi = (float(v) for v in text.split(","))
     except ValueError:
-        raise InputError(f"--preview_range {text!r}: expected MIN,MAX in metres") from None
-    if not (np.isfinite(lo) and np.isfinite(hi) and hi > lo):
-        raise InputError(f"--preview_range {text!r}: expected finite MIN < MAX in metres")
+        raise InputError(f"{flag} {text!r}: expected MIN,MAX in metres") from None
+    if not (np.isfinite(lo) and np.isfinite(hi) and (lo >= 0 or not non_negative) and hi > lo):
+        bound = "0 <= MIN < MAX" if non_negative else "MIN < MAX"
+        raise InputError(f"{flag} {text!r}: expected finite {bound} in metres")
     return lo, hi
+
+
+def _preview_range(text: str | None) -> tuple[float, float] | None:
+    return _metres_range("--preview_range", text, non_negative=False)
 
 
 def _clip(text: str | None) -> tuple[float, float] | None:
-    if text is None:
-        return None
-    try:
-        lo, hi = (float(v) for v in text.split(","))
-    except ValueError:
-        raise InputError(f"--clip {text!r}: expected MIN,MAX in metres") from None
-    if not (np.isfinite(lo) and np.isfinite(hi) and 0 <= lo < hi):
-        raise InputError(f"--clip {text!r}: expected finite 0 <= MIN < MAX in metres")
-    return lo, hi
+    return _metres_range("--clip", text, non_negative=True)
 
 
 def write_outputs(job: Job, frame: Frame, completed: np.ndarray,
@@ -340,8 +338,7 @@ def _say_scale(frame: Frame, source: str, said: set) -> None:
 
 def _exported_file(ckpt: str) -> pathlib.Path | None:
     """The exported model ``ckpt`` names (the file, or a folder's model.onnx), or None."""
-    path = pathlib.Path(ckpt)
-    file = path / EXPORTED_NAME if path.is_dir() else path
+    file = exported_file(ckpt)
     return file if file.is_file() and file.suffix.lower() == ".onnx" else None
 
 
