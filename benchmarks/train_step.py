@@ -17,6 +17,9 @@ dispatch as they are; the step compiled with ``tdcnet_jax.compiler_options``, wh
 (``host_memory.keep_freed_heap()``), so that neither side's figure owes anything to the other's
 allocator settings.
 
+Both report, per timed step (median), the process's minor page faults and system CPU time:
+memory the allocator maps afresh every step shows there.
+
 Memory: the JAX figures include XLA's buffer assignment of the step (``memory_analysis()``:
 arguments, outputs, aliased (donated) bytes, temp) and the RSS after compiling, before the first
 step (``host_memory.retain_freed_memory()`` returns the compiler's freed heap to the system after
@@ -78,6 +81,17 @@ def minor_faults() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 
 
+def faults_and_system_s() -> tuple[int, float]:
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_minflt, usage.ru_stime
+
+
+def per_step_median(before: list, after: list) -> tuple[float, float]:
+    """Median minor page faults and system CPU seconds of the timed steps."""
+    diffs = np.array(after, dtype=np.float64) - np.array(before, dtype=np.float64)
+    return float(np.median(diffs[:, 0])), round(float(np.median(diffs[:, 1])), 3)
+
+
 def bench_jax(args) -> dict:
     from tdcnet_jax import host_memory
 
@@ -133,20 +147,25 @@ def bench_jax(args) -> dict:
                     devices=jax.device_count(), xla_options=xla_options, img_per_s=None,
                     jax_host_memory_retained=bool(retained))
     peak_before_steps = peak_rss_mib()
-    times, losses = [], []
+    times, losses, usage_before, usage_after = [], [], [], []
     for i in range(args.warmup + args.steps):
+        usage = faults_and_system_s()
         t0 = time.perf_counter()
         state, out = compiled(state, batch, beta)
         loss = float(out["loss"])  # waits for the step
         if i >= args.warmup:
             times.append(time.perf_counter() - t0)
+            usage_before.append(usage)
+            usage_after.append(faults_and_system_s())
         losses.append(loss)
     median = float(np.median(times))
+    step_faults, step_system_s = per_step_median(usage_before, usage_after)
     result = dict(img_per_s=args.batch / median, step_s_median=median,
                   step_s_all=[round(t, 4) for t in times], compile_s=compile_s, init_s=init_s,
                   params=int(n_params), losses=[round(x, 5) for x in losses],
                   peak_rss_mib=peak_rss_mib(), device=str(jax.devices()[0].device_kind),
                   jax_host_memory_retained=bool(retained), minor_page_faults=minor_faults(),
+                  step_minor_page_faults=step_faults, step_system_s=step_system_s,
                   platform=jax.default_backend(), devices=jax.device_count(),
                   xla_options=xla_options, xla_memory_mib=xla_memory, remat=args.remat,
                   rss_after_compile_mib=rss_after_compile,
@@ -201,8 +220,9 @@ def bench_torch(args) -> dict:
     depth, gt = torch.from_numpy(nb["depth"]), torch.from_numpy(nb["depth_gt"])
     k = torch.from_numpy(nb["intrinsics"])
     mask, dilated = torch.from_numpy(nb["loss_mask"]), torch.from_numpy(nb["loss_mask_dilated"])
-    times, losses = [], []
+    times, losses, usage_before, usage_after = [], [], [], []
     for i in range(args.torch_warmup + args.torch_steps):
+        usage = faults_and_system_s()
         t0 = time.perf_counter()
         opt.zero_grad()
         pred = model(rgb, depth).view(args.batch, args.height, args.width)
@@ -213,8 +233,12 @@ def bench_torch(args) -> dict:
         losses.append(float(loss.detach()))
         if i >= args.torch_warmup:
             times.append(time.perf_counter() - t0)
+            usage_before.append(usage)
+            usage_after.append(faults_and_system_s())
     median = float(np.median(times))
+    step_faults, step_system_s = per_step_median(usage_before, usage_after)
     figures = dict(img_per_s=args.batch / median, step_s_median=median,
+                   step_minor_page_faults=step_faults, step_system_s=step_system_s,
                    step_s_all=[round(t, 4) for t in times], version=torch.__version__,
                    threads=torch.get_num_threads(), losses=[round(x, 5) for x in losses],
                    host_memory_retained=bool(retained), peak_rss_mib=peak_rss_mib())
@@ -287,7 +311,9 @@ def main() -> None:
     print(f"jax  {result['device']} x{result['devices']} {args.dtype}: "
           f"{result['img_per_s']:.3f} img/s (median step {result['step_s_median']:.3f} s), "
           f"compile {result['compile_s']:.1f} s, init {result['init_s']:.1f} s, "
-          f"peak RSS {result['peak_rss_mib']:.0f} MiB, host memory retained: "
+          f"peak RSS {result['peak_rss_mib']:.0f} MiB, per step "
+          f"{result['step_minor_page_faults']:.0f} page faults and "
+          f"{result['step_system_s']:.2f} s system time, host memory retained: "
           f"{result['jax_host_memory_retained']}, XLA options {result['xla_options']}",
           flush=True)
     if args.official_repo:
@@ -305,7 +331,9 @@ def main() -> None:
                 print(f"{kind} official: {result[prefix + 'img_per_s']:.3f} img/s "
                       f"(median step {result[prefix + 'step_s_median']:.3f} s, "
                       f"{result[prefix + 'threads']} threads, peak RSS "
-                      f"{result[prefix + 'peak_rss_mib']:.0f} MiB); jax / {kind} = "
+                      f"{result[prefix + 'peak_rss_mib']:.0f} MiB, per step "
+                      f"{result[prefix + 'step_minor_page_faults']:.0f} page faults and "
+                      f"{result[prefix + 'step_system_s']:.2f} s system time); jax / {kind} = "
                       f"{ratio:.2f}", flush=True)
     if args.json:
         print(json.dumps(result))
