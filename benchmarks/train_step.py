@@ -77,19 +77,16 @@ def current_rss_mib() -> float:
     return float("nan")
 
 
-def minor_faults() -> int:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-
-
-def faults_and_system_s() -> tuple[int, float]:
+def faults_and_system_s() -> np.ndarray:
+    """[minor page faults, system CPU seconds] of this process so far."""
     usage = resource.getrusage(resource.RUSAGE_SELF)
-    return usage.ru_minflt, usage.ru_stime
+    return np.array([usage.ru_minflt, usage.ru_stime])
 
 
-def per_step_median(before: list, after: list) -> tuple[float, float]:
-    """Median minor page faults and system CPU seconds of the timed steps."""
-    diffs = np.array(after, dtype=np.float64) - np.array(before, dtype=np.float64)
-    return float(np.median(diffs[:, 0])), round(float(np.median(diffs[:, 1])), 3)
+def per_step_median(step_usage: list) -> tuple[float, float]:
+    """Median minor page faults and system CPU seconds of the timed steps (their usage diffs)."""
+    faults, system_s = np.median(np.array(step_usage), axis=0)
+    return float(faults), round(float(system_s), 3)
 
 
 def bench_jax(args) -> dict:
@@ -147,7 +144,7 @@ def bench_jax(args) -> dict:
                     devices=jax.device_count(), xla_options=xla_options, img_per_s=None,
                     jax_host_memory_retained=bool(retained))
     peak_before_steps = peak_rss_mib()
-    times, losses, usage_before, usage_after = [], [], [], []
+    times, losses, step_usage = [], [], []
     for i in range(args.warmup + args.steps):
         usage = faults_and_system_s()
         t0 = time.perf_counter()
@@ -155,16 +152,16 @@ def bench_jax(args) -> dict:
         loss = float(out["loss"])  # waits for the step
         if i >= args.warmup:
             times.append(time.perf_counter() - t0)
-            usage_before.append(usage)
-            usage_after.append(faults_and_system_s())
+            step_usage.append(faults_and_system_s() - usage)
         losses.append(loss)
     median = float(np.median(times))
-    step_faults, step_system_s = per_step_median(usage_before, usage_after)
+    step_faults, step_system_s = per_step_median(step_usage)
     result = dict(img_per_s=args.batch / median, step_s_median=median,
                   step_s_all=[round(t, 4) for t in times], compile_s=compile_s, init_s=init_s,
                   params=int(n_params), losses=[round(x, 5) for x in losses],
                   peak_rss_mib=peak_rss_mib(), device=str(jax.devices()[0].device_kind),
-                  jax_host_memory_retained=bool(retained), minor_page_faults=minor_faults(),
+                  jax_host_memory_retained=bool(retained),
+                  minor_page_faults=int(faults_and_system_s()[0]),
                   step_minor_page_faults=step_faults, step_system_s=step_system_s,
                   platform=jax.default_backend(), devices=jax.device_count(),
                   xla_options=xla_options, xla_memory_mib=xla_memory, remat=args.remat,
@@ -220,7 +217,7 @@ def bench_torch(args) -> dict:
     depth, gt = torch.from_numpy(nb["depth"]), torch.from_numpy(nb["depth_gt"])
     k = torch.from_numpy(nb["intrinsics"])
     mask, dilated = torch.from_numpy(nb["loss_mask"]), torch.from_numpy(nb["loss_mask_dilated"])
-    times, losses, usage_before, usage_after = [], [], [], []
+    times, losses, step_usage = [], [], []
     for i in range(args.torch_warmup + args.torch_steps):
         usage = faults_and_system_s()
         t0 = time.perf_counter()
@@ -233,10 +230,9 @@ def bench_torch(args) -> dict:
         losses.append(float(loss.detach()))
         if i >= args.torch_warmup:
             times.append(time.perf_counter() - t0)
-            usage_before.append(usage)
-            usage_after.append(faults_and_system_s())
+            step_usage.append(faults_and_system_s() - usage)
     median = float(np.median(times))
-    step_faults, step_system_s = per_step_median(usage_before, usage_after)
+    step_faults, step_system_s = per_step_median(step_usage)
     figures = dict(img_per_s=args.batch / median, step_s_median=median,
                    step_minor_page_faults=step_faults, step_system_s=step_system_s,
                    step_s_all=[round(t, 4) for t in times], version=torch.__version__,

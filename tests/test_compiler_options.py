@@ -102,4 +102,3 @@ def test_train_schedule_follows_the_config():
     config.model.remat = "none"
     config.cpu_train_schedule = "memory_optimized"
     assert train_lib.memory_optimized_schedule(config)
-
