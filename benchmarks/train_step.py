@@ -26,8 +26,8 @@ step (``host_memory.retain_freed_memory()`` returns the compiler's freed heap to
 each compile). ``--remat POLICY`` sets ``config.model.remat``; ``--compile_only`` stops after
 compiling (e.g. ``--height 720 --width 1280 --batch 2``). ``--onednn`` adds XLA's oneDNN
 convolution fusion to the compiler options and ``--xla_option KEY=VALUE`` any option.
-``--cpu_train_schedule memory_optimized`` compiles with XLA:CPU's memory-optimized scheduler
-(train.py's ``config.cpu_train_schedule``; its default "auto" picks it with ``--remat``).
+``--cpu_train_schedule default`` compiles with XLA:CPU's default scheduler instead of the
+memory-optimized one (train.py's ``config.cpu_train_schedule``; its default "auto" is the latter).
 """
 
 from __future__ import annotations
@@ -259,7 +259,7 @@ def main() -> None:
     p.add_argument("--cpu_train_schedule", default="auto",
                    choices=["auto", "default", "memory_optimized"],
                    help="config.cpu_train_schedule: XLA:CPU's scheduler for the step (auto: the "
-                        "memory-optimized one with --remat, as train.py)")
+                        "memory-optimized one, as train.py; default: XLA's)")
     p.add_argument("--compile_only", action="store_true",
                    help="compile and print XLA's memory analysis only (no steps, no torch)")
     p.add_argument("--steps", type=int, default=5, help="timed steps after warm-up")

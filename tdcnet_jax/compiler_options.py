@@ -12,15 +12,15 @@ change nothing else in the process, and a researcher's own ``jax.jit`` can pass
 YNNPACK fusions (the user's choice wins) and when this jaxlib does not know them.
 
 ``memory_optimized=True`` adds XLA:CPU's memory-optimized instruction scheduler
-(``CPU_MEMORY_SCHEDULER``; train steps ask for it through ``config.cpu_train_schedule``, by
-default when ``config.model.remat`` is set). The default (concurrency-optimized) scheduler
-starts work as early as it can, so that independent thunks run side by side: in a train step
-that keeps transposed copies of activations alive from the forward pass on, and with
+(``CPU_MEMORY_SCHEDULER``; train steps get it through ``config.cpu_train_schedule``, whose
+default "auto" asks for it). XLA's default (concurrency-optimized) scheduler starts work as
+early as it can, so that independent thunks run side by side: in a train step that keeps
+transposed copies of activations alive from the forward pass on, and with
 ``config.model.remat`` it hoists every block's recomputation to the start of the backward pass,
-where all of them are alive at once and rematerialisation saves nothing
-(``benchmarks/train_step.py`` prints XLA's buffer assignment and the step time with either
-scheduler; the README's "Speed on CPU" has the figures). The memory-optimized one costs step
-time, as fewer thunks run side by side, so it is not the default; the forward keeps XLA's too.
+where all of them are alive at once and rematerialisation saves nothing. On this model's train
+step the memory-optimized one gives a much smaller peak for a step about 2 % slower
+(``benchmarks/train_step.py --cpu_train_schedule default`` compares; the README's "Speed on
+CPU" has the figures). The forward keeps XLA's scheduler: it holds few activations.
 """
 
 from __future__ import annotations

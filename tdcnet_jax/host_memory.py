@@ -21,7 +21,10 @@ What it changes, for the whole process:
 - ``jax_cpu_enable_async_dispatch = False``: the CPU backend runs a computation on the calling
   (main) thread, whose allocations come from the main heap; worker threads' heaps are capped at
   64 MiB by glibc and always ``mmap`` blocks larger than that. A jitted call then returns when
-  the step is done. GPU and TPU dispatch is unchanged.
+  the step is done. GPU and TPU dispatch is unchanged. This holds only for inputs already on
+  the device: ``on_device_now`` places numpy inputs first (the train step and the forward of
+  ``train_lib`` and ``inference`` call it; the input pipeline's prefetched batches are placed
+  already).
 
 It has to run before JAX creates its CPU client (the first computation or device query); later,
 off glibc (macOS, musl) or with ``TDCNET_RETAIN_HOST_MEMORY=0`` it changes nothing.
@@ -33,6 +36,7 @@ import ctypes
 import os
 import platform
 import sys
+from typing import Any
 
 ENV_SWITCH = "TDCNET_RETAIN_HOST_MEMORY"
 _M_TRIM_THRESHOLD = -1  # glibc's <malloc.h> constants
@@ -104,3 +108,23 @@ def release_free_memory() -> bool:
     if not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc":
         return False
     return bool(ctypes.CDLL(None).malloc_trim(0))
+
+
+def on_device_now(tree: Any, target: Any = None) -> Any:
+    """``tree`` with its numpy leaves placed on the device and ready, when the settings above are
+    in effect; ``tree`` itself otherwise (and on GPU/TPU, and with several processes).
+
+    Why: the CPU backend runs a computation on the calling thread only when all its inputs are
+    ready. A numpy input is copied to the device asynchronously, so the computation is started
+    later by a worker thread, whose glibc heap cannot hold the scratch space: it is mapped and
+    faulted in afresh at every call. target: a ``jax.sharding.Sharding`` (or None: the default
+    device), as ``jax.device_put`` takes it.
+    """
+    import jax  # noqa: PLC0415
+    import numpy as np  # noqa: PLC0415
+
+    if not _applied or jax.default_backend() != "cpu" or jax.process_count() > 1:
+        return tree
+    if not any(isinstance(leaf, np.ndarray) for leaf in jax.tree.leaves(tree)):
+        return tree
+    return jax.block_until_ready(jax.device_put(tree, target))

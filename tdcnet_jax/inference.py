@@ -24,7 +24,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from tdcnet_jax import compiler_options, sharding
+from tdcnet_jax import compiler_options, host_memory, sharding
 
 # Traces of the jitted forward by (model, depth_norm, mesh, rgb batch shape): one each if every
 # batch shape compiles once.
@@ -59,11 +59,14 @@ def make_forward_fn(model, *, depth_norm: float = 1.0,
 @functools.lru_cache(maxsize=16)
 def _forward_fn(model, depth_norm: float, mesh: jax.sharding.Mesh | None) -> Callable:
     jitted = _jitted(model, depth_norm, mesh)
+    data = sharding.batch_sharding(mesh) if mesh is not None else None
 
     def forward(variables: Mapping[str, Any], rgb: Any, depth: Any) -> jax.Array:
         variables = eval_variables(variables)
         if mesh is not None:
             variables = sharding.replicate(variables, mesh)
+        # numpy frames are put on the device first, so that the CPU forward runs on this thread.
+        rgb, depth = host_memory.on_device_now((rgb, depth), data)
         return jitted(variables, rgb, depth)
 
     forward.jitted = jitted

@@ -28,7 +28,7 @@ import optax
 from flax import struct
 from flax.training import train_state
 
-from tdcnet_jax import compiler_options, losses, sharding
+from tdcnet_jax import compiler_options, host_memory, losses, sharding
 
 Batch = Mapping[str, jax.Array]
 
@@ -80,7 +80,9 @@ def train_state_from_variables(model: nn.Module, tx: optax.GradientTransformatio
         apply_fn=model.apply,
         params=params,
         tx=tx,
-        opt_state=tx.init(params),
+        # One compiled init for all the moments: op by op, every parameter shape would leave
+        # its own small executable in JAX's caches for the life of the process.
+        opt_state=jax.jit(tx.init)(params),
         batch_stats=variables.get("batch_stats", {}),
         rng=rng,
         skipped_steps=jnp.zeros((), jnp.int32),
@@ -168,23 +170,23 @@ def _as_beta(beta: Any) -> Any:
 
 def memory_optimized_schedule(config: Any) -> bool:
     """Whether the train step compiles with XLA:CPU's memory-optimized scheduler
-    (``config.cpu_train_schedule``; "auto": when ``config.model.remat`` is set)."""
-    choice = config.get("cpu_train_schedule", "auto")
-    if choice == "auto":
-        return config.model.get("remat", "none") != "none"
-    return choice == "memory_optimized"
+    (``config.cpu_train_schedule``: "auto", the default, and "memory_optimized" do; "default"
+    keeps XLA's own scheduler)."""
+    return config.get("cpu_train_schedule", "auto") in ("auto", "memory_optimized")
 
 
 def make_train_step(loss_config: Any, *, mesh: jax.sharding.Mesh | None = None,
                     donate: bool = True,
                     xla_options: Mapping[str, Any] | None = None,
-                    memory_optimized_schedule: bool = False) -> Callable:
+                    memory_optimized_schedule: bool = True) -> Callable:
     """``train_step(state, batch, beta) -> (state, metrics)`` jitted, the state donated.
 
     ``xla_options``: compiler options, default ``compiler_options.for_mesh(mesh,
-    memory_optimized=memory_optimized_schedule)`` ({} keeps XLA's defaults). The returned
-    function's ``.jitted`` attribute is the underlying ``jax.jit`` object (for ``lower``, cost
-    analysis, or ``_cache_size()`` to count compilations).
+    memory_optimized=memory_optimized_schedule)`` ({} keeps XLA's defaults; the trainer passes
+    ``memory_optimized_schedule(config)``). A batch of numpy arrays is put on the device before
+    the step (``host_memory.on_device_now``). The returned function's ``.jitted`` attribute is
+    the underlying ``jax.jit`` object (for ``lower``, cost analysis, or ``_cache_size()`` to
+    count compilations).
     """
     step = functools.partial(train_step, loss_config=loss_config)
     kwargs: dict[str, Any] = {"donate_argnums": (0,) if donate else ()}
@@ -197,9 +199,12 @@ def make_train_step(loss_config: Any, *, mesh: jax.sharding.Mesh | None = None,
         kwargs["in_shardings"] = (rep, sharding.batch_sharding(mesh), rep)
         kwargs["out_shardings"] = (rep, rep)
     jitted = jax.jit(step, **kwargs)
+    batch_target = sharding.batch_sharding(mesh) if mesh is not None else None
 
     @functools.wraps(train_step)
     def run(state: TrainState, batch: Batch, beta: Any):
+        # A numpy batch is put on the device first, so that the CPU step runs on this thread.
+        batch = host_memory.on_device_now(batch, batch_target)
         return jitted(state, batch, _as_beta(beta))
 
     run.jitted = jitted

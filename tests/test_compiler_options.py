@@ -81,24 +81,26 @@ def test_the_jitted_steps_compile_with_the_options(monkeypatch):
 
     monkeypatch.setattr(train_lib.jax, "jit", recording_jit)
     cfg = get_config()
-    train_lib.make_train_step(cfg.loss)
-    train_lib.make_train_step(cfg.loss, memory_optimized_schedule=True)
+    train_lib.make_train_step(cfg.loss)  # the memory-optimized scheduler by default
+    train_lib.make_train_step(cfg.loss, memory_optimized_schedule=False)
     # The eval forward, for a model no other test builds (its jitted function is cached).
     inference.make_forward_fn(create_model(decoder_features=40))
     train_lib.make_train_step(cfg.loss, xla_options={})
     plain = compiler_options.for_platform("cpu")
     smaller = compiler_options.for_platform("cpu", memory_optimized=True)
     assert smaller == {**plain, **compiler_options.CPU_MEMORY_SCHEDULER}
-    assert seen == [plain, smaller, plain, {}]
+    assert seen == [smaller, plain, plain, {}]
 
 
 def test_train_schedule_follows_the_config():
     config = get_config()
-    assert not train_lib.memory_optimized_schedule(config)  # "auto" without remat
+    assert config.cpu_train_schedule == "auto"
+    assert train_lib.memory_optimized_schedule(config)  # "auto": the memory-optimized one
     config.model.remat = "nothing_saveable"
-    assert train_lib.memory_optimized_schedule(config)  # remat saves nothing without it on CPU
+    assert train_lib.memory_optimized_schedule(config)
     config.cpu_train_schedule = "default"
     assert not train_lib.memory_optimized_schedule(config)
     config.model.remat = "none"
+    assert not train_lib.memory_optimized_schedule(config)
     config.cpu_train_schedule = "memory_optimized"
     assert train_lib.memory_optimized_schedule(config)

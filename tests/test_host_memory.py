@@ -110,3 +110,45 @@ def test_freed_heap_goes_back_to_the_system_after_each_compile():
     figures = json.loads(out.stdout.strip().splitlines()[-1])
     assert figures["cached"] == 0 and figures["short"] == 0 and figures["compiled"] >= 1, figures
     assert figures["freed"] - figures["after"] > 200, figures
+
+
+# The PROBE's function on a numpy input, called directly and through on_device_now; prints the
+# minor page faults of 6 runs of each (after 2 warm-up runs) and the scratch size in pages.
+NUMPY_PROBE = textwrap.dedent("""
+    import json, resource
+    from tdcnet_jax import host_memory
+    host_memory.retain_freed_memory()
+    import jax, jax.numpy as jnp, numpy as np
+    x = np.linspace(0.0, 1.0, 32 * 2**20, dtype=np.float32)
+    f = jax.jit(lambda x: jnp.cumsum(jnp.sin(x))[::4096].sum() + jnp.cos(x).sum())
+    scratch = f.lower(x).compile().memory_analysis().temp_size_in_bytes
+    faults, values = {}, {}
+    for name, prepare in (("numpy", lambda: x), ("on_device_now",
+                                                  lambda: host_memory.on_device_now(x))):
+        for _ in range(2):
+            f(prepare()).block_until_ready()
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        for _ in range(6):
+            values[name] = float(f(prepare()))
+        faults[name] = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+    placed = host_memory.on_device_now({"a": x, "b": jnp.ones(3)})
+    print(json.dumps(dict(faults=faults, values=values, scratch_pages=scratch // 4096,
+                          placed=[type(v).__name__ for v in placed.values()],
+                          ready=all(v.is_ready() for v in placed.values()))))
+""")
+
+
+def test_numpy_inputs_put_on_the_device_first_reuse_the_scratch_memory():
+    # A numpy input reaches the device asynchronously, so the computation starts on a worker
+    # thread, whose heap maps the scratch space afresh every run; placed and waited for first,
+    # it runs on the calling thread and reuses the retained heap.
+    out = subprocess.run([sys.executable, "-c", NUMPY_PROBE], capture_output=True, text=True,
+                         check=True, timeout=300,
+                         env=dict(os.environ, TDCNET_RETAIN_HOST_MEMORY="1"))
+    figures = json.loads(out.stdout.strip().splitlines()[-1])
+    pages = figures["scratch_pages"]
+    assert pages > 50_000, figures
+    assert figures["faults"]["numpy"] > 4 * pages, figures
+    assert figures["faults"]["on_device_now"] < 1.5 * pages, figures
+    assert figures["values"]["numpy"] == figures["values"]["on_device_now"], figures
+    assert figures["placed"] == ["ArrayImpl", "ArrayImpl"] and figures["ready"], figures
