@@ -194,12 +194,12 @@ def make_train_step(loss_config: Any, *, mesh: jax.sharding.Mesh | None = None,
         xla_options = compiler_options.for_mesh(mesh,
                                                 memory_optimized=memory_optimized_schedule)
     kwargs["compiler_options"] = dict(xla_options)
+    batch_target = sharding.batch_sharding(mesh) if mesh is not None else None
     if mesh is not None:
         rep = sharding.replicated_sharding(mesh)
-        kwargs["in_shardings"] = (rep, sharding.batch_sharding(mesh), rep)
+        kwargs["in_shardings"] = (rep, batch_target, rep)
         kwargs["out_shardings"] = (rep, rep)
     jitted = jax.jit(step, **kwargs)
-    batch_target = sharding.batch_sharding(mesh) if mesh is not None else None
 
     @functools.wraps(train_step)
     def run(state: TrainState, batch: Batch, beta: Any):
