@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from tdcnet_jax.data import camera as cam
+from tdcnet_jax.data import preprocess
 
 IMAGE = "sensor_msgs/msg/Image"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
@@ -127,7 +128,8 @@ def decode_depth(msg: Any, where: str, depth_scale: float | None = None
     if msg.encoding == "32FC1":
         depth, bad = cam.missing_to_zero(depth)
         return (depth * np.float32(depth_scale or 1.0)).astype(np.float32), bad
-    return (depth.astype(np.float32) * np.float32(depth_scale or DEFAULT_MM)), 0
+    # As the datasets and DepthCompleter convert, so a bag frame gives the same bits.
+    return preprocess.units_to_metres(depth, depth_scale or DEFAULT_MM), 0
 
 
 def encode_depth(image_type: Callable, header: Any, depth_m: np.ndarray, encoding: str) -> Any:

@@ -713,8 +713,8 @@ def evaluate_checkpoint(ckpt: str | os.PathLike, data_config: Any, *,
                         protocol: str = "official", out_dir: str | os.PathLike | None = None,
                         num_pictures: int = 4, num_worst: int = 4,
                         batch_size: int | None = None, mesh: jax.sharding.Mesh | None = None,
-                        synthetic_scenes: int = SYNTHETIC_DEFAULTS["num_scenes"],
-                        synthetic_seed: int = SYNTHETIC_DEFAULTS["seed"],
+                        synthetic_scenes: int | None = None, synthetic_seed: int | None = None,
+                        synthetic_sensors: str | None = None,
                         selected_by: str | None = None, force: bool = False,
                         progress: bool = False) -> CheckpointEvaluation:
     """evaluate.py's work: a checkpoint (ours or converted) on test sets, results on disk.
@@ -725,6 +725,9 @@ def evaluate_checkpoint(ckpt: str | os.PathLike, data_config: Any, *,
     splits: comma-separated test sets; None: the checkpoint config's ``data.eval`` (a converted
       official checkpoint has none: then EvaluationError).
     batch_size: None: the checkpoint config's ``eval_batch_size``, else 16.
+    synthetic_scenes, synthetic_seed, synthetic_sensors: the built-in synthetic dataset's
+      generator settings (``ensure_prepared``); each None: the checkpoint config's
+      ``data.synthetic``, else ``SYNTHETIC_DEFAULTS``.
     mesh: default ``sharding.create_mesh()`` (every device).
     Writes ``out_dir/results.json``, ``report.html``, ``per_image_<set>.csv``,
     ``rmse_histogram_<set>.png`` and ``pictures/<set>/*.png`` (the first ``num_pictures`` and
@@ -762,8 +765,13 @@ def evaluate_checkpoint(ckpt: str | os.PathLike, data_config: Any, *,
         check_writable(out_dir)
     model, variables, _ = checkpointing.load(checkpoint)
     try:
-        prepare.ensure_prepared(data, specs, synthetic_scenes=synthetic_scenes,
-                                synthetic_seed=synthetic_seed)
+        synthetic = {**SYNTHETIC_DEFAULTS, **((config.get("data") or {}).get("synthetic") or {})}
+        for key, value in (("num_scenes", synthetic_scenes), ("seed", synthetic_seed),
+                           ("sensors", synthetic_sensors)):
+            synthetic[key] = synthetic[key] if value is None else value
+        prepare.ensure_prepared(data, specs, synthetic_scenes=int(synthetic["num_scenes"]),
+                                synthetic_seed=int(synthetic["seed"]),
+                                synthetic_sensors=str(synthetic["sensors"]))
         # Every set opens before anything is evaluated: wrong use fails early.
         evaluator = Evaluator.for_test_sets(
             model, data, specs, batch_size, mesh=mesh, protocol=protocol,

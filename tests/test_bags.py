@@ -196,7 +196,8 @@ def test_decoding_honours_step_and_endianness():
     msg = ts.types[bags.IMAGE](header=header, height=2, width=3, encoding="mono16",
                                is_bigendian=1, step=8, data=padded.reshape(-1))
     metres, _ = bags.decode_depth(msg, "m")
-    np.testing.assert_allclose(metres, np.arange(6).reshape(2, 3) / 1000.0, rtol=1e-6)
+    # units / 1000 in float32, bit for bit as the datasets and DepthCompleter convert
+    np.testing.assert_array_equal(metres, np.arange(6, dtype=np.float32).reshape(2, 3) / 1000)
     bgra = np.arange(2 * 3 * 4, dtype=np.uint8).reshape(2, 3, 4)
     msg = _image(ts, header, bgra, "bgra8")
     np.testing.assert_array_equal(bags.decode_color(msg, "c"), bgra[..., [2, 1, 0]])

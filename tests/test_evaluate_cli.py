@@ -257,6 +257,19 @@ def test_bad_split_names(env, tiny_ckpt, tiny_run):
             evaluation.evaluate_checkpoint(tiny_ckpt, data, splits=split)
 
 
+def test_synthetic_settings_default_to_the_checkpoints(env, tiny_ckpt, tiny_run):
+    data = local_data_config(env)  # the 10 scenes of tiny_run are there
+    # The tiny checkpoint's config has no data.synthetic: the defaults (300 scenes) are refused.
+    with pytest.raises(evaluation.EvaluationError, match="generated with"):
+        evaluation.evaluate_checkpoint(tiny_ckpt, data, out_dir=env["root"] / "refused")
+    config = checkpointing.load_config(tiny_ckpt)
+    config["data"]["synthetic"] = {"num_scenes": 10, "seed": 0, "sensors": "D435,L515"}
+    _, variables, _ = checkpointing.load(tiny_ckpt)
+    path = checkpointing.save_model(env["root"] / "tiny_synthetic", variables, config)
+    done = evaluation.evaluate_checkpoint(path, data, num_pictures=0, num_worst=0)
+    assert set(done.results) == {SPLIT} and done.results[SPLIT]["model"]["rmse"] > 0
+
+
 def test_checkpoint_config_without_data_fields(env, tiny_ckpt):
     bare = checkpointing.load_config(tiny_ckpt)
     bare["data"] = {"eval": SPLIT}

@@ -51,15 +51,19 @@ def random_variables(model, seed: int = 0) -> dict:
     return traverse_util.unflatten_dict(out)
 
 
-@pytest.fixture(scope="module")
-def ckpt(tmp_path_factory) -> pathlib.Path:
+def save_tiny_checkpoint(folder: pathlib.Path) -> pathlib.Path:
+    """folder/ckpt: a tiny TDCNet (``random_variables``), input MODEL_HW, range [0, DEPTH_MAX]."""
     model = create_model(embed_dim=8, depths=(1, 1, 1, 1), num_heads=(1, 1, 1, 1), window_size=4,
                          decoder_features=16, stem_features=8, resnet_blocks=(1, 1, 1, 1))
     config = {"model": model_config_dict(model),
               "data": {"image_size": list(MODEL_HW), "depth_min": 0.0, "depth_max": DEPTH_MAX,
                        "depth_norm": 1.0}}
-    return checkpointing.save_model(tmp_path_factory.mktemp("predict") / "ckpt",
-                                    random_variables(model), config)
+    return checkpointing.save_model(folder / "ckpt", random_variables(model), config)
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory) -> pathlib.Path:
+    return save_tiny_checkpoint(tmp_path_factory.mktemp("predict"))
 
 
 @pytest.fixture(scope="module")

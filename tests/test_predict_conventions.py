@@ -19,33 +19,15 @@ import cv2
 import flax.linen as nn
 import numpy as np
 import pytest
-from flax import traverse_util
 from test_bags import frames as bag_frames
 from test_bags import read_topic, write_bag
+from test_predict import K_NATIVE, save_tiny_checkpoint
 
-from tdcnet_jax import checkpointing
 from tdcnet_jax.data import camera, layouts
-from tdcnet_jax.models import abstract_variables, create_model, model_config_dict
 from tdcnet_jax.predict import DepthCompleter
 from tdcnet_jax.predict.cli import main
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
-MODEL_HW = (48, 64)
-K_NATIVE = np.array([[100.0, 0, 59.5], [0, 101.0, 44.5], [0, 0, 1]])  # for 90 x 120 frames
-
-
-def random_variables(model, seed: int = 0) -> dict:
-    rng = np.random.default_rng(seed)
-    out = {}
-    for path, leaf in traverse_util.flatten_dict(abstract_variables(model)).items():
-        if path[-1] == "var":
-            value = rng.uniform(0.5, 1.5, leaf.shape)
-        elif path[-1] == "kernel":
-            value = rng.standard_normal(leaf.shape) / np.sqrt(np.prod(leaf.shape[:-1]))
-        else:
-            value = 0.05 * rng.standard_normal(leaf.shape)
-        out[path] = np.asarray(value, np.float32)
-    return traverse_util.unflatten_dict(out)
 
 
 def synthetic_frame(seed: int, hw=(90, 120)) -> dict:
@@ -61,13 +43,7 @@ def synthetic_frame(seed: int, hw=(90, 120)) -> dict:
 
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory) -> pathlib.Path:
-    model = create_model(embed_dim=8, depths=(1, 1, 1, 1), num_heads=(1, 1, 1, 1), window_size=4,
-                   decoder_features=16, stem_features=8, resnet_blocks=(1, 1, 1, 1))
-    config = {"model": model_config_dict(model),
-              "data": {"image_size": list(MODEL_HW), "depth_min": 0.0, "depth_max": 2.0,
-                       "depth_norm": 1.0}}
-    return checkpointing.save_model(tmp_path_factory.mktemp("conv") / "ckpt",
-                                    random_variables(model), config)
+    return save_tiny_checkpoint(tmp_path_factory.mktemp("conv"))
 
 
 @pytest.fixture(scope="module")

@@ -447,6 +447,26 @@ def test_second_prepare_does_nothing_and_other_arguments_are_refused(prepared, c
         synthetic.prepare(data_dir, num_scenes=5, seed=3)
 
 
+def test_first_use_refuses_scenes_generated_with_other_settings(prepared):
+    from tdcnet_jax.data import prepare  # noqa: PLC0415
+
+    data_dir, _, _ = prepared
+    folder = data_dir / "synthetic_transparent"
+    data = _data_config(data_dir)
+    specs = ["synthetic_transparent:train"]
+    before = {p: p.stat().st_mtime_ns for p in folder.rglob("*") if p.is_file()}
+    prepare.ensure_prepared(data, specs, synthetic_scenes=4, synthetic_seed=3,
+                            synthetic_sensors="D435,L515")
+    for other in ({"synthetic_scenes": 5, "synthetic_seed": 3},
+                  {"synthetic_scenes": 4, "synthetic_seed": 0},
+                  {"synthetic_scenes": 4, "synthetic_seed": 3, "synthetic_sensors": "D435"}):
+        with pytest.raises(prepare.PreparationError) as e:
+            prepare.ensure_prepared(data, specs, **other)
+        assert str(e.value).startswith(f"{folder} holds synthetic_transparent generated with")
+        assert "use another data_dir or delete" in str(e.value)
+    assert {p: p.stat().st_mtime_ns for p in folder.rglob("*") if p.is_file()} == before
+
+
 def test_loader_batches_follow_the_batch_contract(prepared):
     from tdcnet_jax import batch as batch_lib  # noqa: PLC0415
     from tdcnet_jax.data import pipeline  # noqa: PLC0415

@@ -15,8 +15,9 @@ eval_batch_size. Image size
 and depth range always come from the checkpoint (what the model was trained with); dataset
 locations and reading settings from --config (default configs/default.py), every field
 overridable (``--config.data.num_workers=0``). The built-in ``synthetic_transparent`` is
-generated on first use (``data.synthetic.num_scenes`` and ``.seed``; when absent
-``tdcnet_jax.data.SYNTHETIC_DEFAULTS``); a real dataset is prepared from
+generated on first use with the --config's ``data.synthetic`` settings (without --config the
+checkpoint config's, else ``tdcnet_jax.data.SYNTHETIC_DEFAULTS``; scenes already generated with
+other settings are refused, naming the folder); a real dataset is prepared from
 ``--config.data.manual_dir.<name>``. Outputs (default ``<workdir>/eval/step_<N>/`` or
 ``<checkpoint>_eval/``, or --out): ``results.json``, ``report.html`` (open it in a browser: the
 table, a histogram of per-image RMSE, the pictures), ``per_image_<set>.csv`` (every frame's id,
@@ -108,12 +109,14 @@ def _evaluate(argv: Sequence[str]) -> None:
         if not FLAGS["num_worst"].present:
             num_worst = int(config.get("num_worst_pictures", num_worst))
     data = (config or default.get_config()).data
-    synthetic = {**SYNTHETIC_DEFAULTS, **(data.get("synthetic") or {})}
+    # Without --config the checkpoint's own generator settings name the synthetic scenes.
+    synthetic = {**SYNTHETIC_DEFAULTS, **(data.get("synthetic") or {})} if config else {}
     done = evaluation.evaluate_checkpoint(
         FLAGS.ckpt, data, splits=splits, step=FLAGS.step, protocol=protocol,
         out_dir=FLAGS.out, force=FLAGS.force, num_pictures=num_pictures, num_worst=num_worst,
         batch_size=batch_size,
-        synthetic_scenes=int(synthetic["num_scenes"]), synthetic_seed=int(synthetic["seed"]),
+        synthetic_scenes=synthetic.get("num_scenes"), synthetic_seed=synthetic.get("seed"),
+        synthetic_sensors=synthetic.get("sensors"),
         progress=True)
     print(evaluation.format_table(done.results))
     print(f"wrote {done.results_path}" + (f" and {len(done.pictures)} pictures in "

@@ -87,7 +87,8 @@ def ensure_prepared(data_config: Any, specs: Sequence[str], *,
     """Prepares what ``specs`` need and is not prepared under ``data_config.data_dir``.
 
     A generated dataset (the built-in ``synthetic_transparent``) is generated
-    (``synthetic.prepare`` with synthetic_scenes, synthetic_seed, synthetic_sensors). A real
+    (``synthetic.prepare`` with synthetic_scenes, synthetic_seed, synthetic_sensors); one
+    prepared already with other settings raises PreparationError naming the folder. A real
     dataset is prepared from ``data_config.manual_dir.<name>`` when that is set (the data layer's
     DatasetNotFoundError names what is missing and where to download it); when it is not set,
     PreparationError says where to download it and which flag to set.
@@ -99,13 +100,18 @@ def ensure_prepared(data_config: Any, specs: Sequence[str], *,
         names += [s.name for s in sources.parse_specs(text) if s.name not in names]
     for name in names:
         cls = builder_class(name)
-        if cls(config=store, data_dir=os.fspath(data_dir)).is_prepared():
-            continue
         if DATASETS[name].generated:
             from tdcnet_jax.data import synthetic  # noqa: PLC0415 (TFDS is slow to import)
 
-            synthetic.prepare(data_dir, num_scenes=synthetic_scenes, seed=synthetic_seed,
-                              sensors=synthetic_sensors, config=store)
+            # Also when it is prepared: prepare() then compares the folder's generator record
+            # with these settings, so that scenes made with others are never used unnoticed.
+            try:
+                synthetic.prepare(data_dir, num_scenes=synthetic_scenes, seed=synthetic_seed,
+                                  sensors=synthetic_sensors, config=store)
+            except ValueError as e:
+                raise PreparationError(str(e)) from e
+            continue
+        if cls(config=store, data_dir=os.fspath(data_dir)).is_prepared():
             continue
         manual = str(_get(_get(data_config, "manual_dir", {}) or {}, name, "") or "")
         if not manual:

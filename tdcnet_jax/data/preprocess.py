@@ -186,6 +186,12 @@ def units_per_metre(depth_scale: float) -> float:
     return float(k)
 
 
+def units_to_metres(units: np.ndarray, depth_scale: float) -> np.ndarray:
+    """Stored units of ``depth_scale`` (= 1/k) metres -> float32 metres, ``units / k`` in float32
+    as the official code divides (a product with float32(1/k) differs in the last bit)."""
+    return units.astype(np.float32) / np.float32(units_per_metre(depth_scale))
+
+
 def metres_to_units(depth_m: np.ndarray, depth_scale: float) -> np.ndarray:
     """Metric depth -> uint16 units of ``depth_scale`` metres, rounded to nearest.
 
@@ -204,7 +210,7 @@ def depth_to_metres(units: np.ndarray, depth_scale: float, depth_min: float, dep
 
     units: (H, W) uint16 stored depth. Returns (H, W) float32.
     """
-    depth = units.astype(np.float32) / np.float32(units_per_metre(depth_scale))
+    depth = units_to_metres(units, depth_scale)
     depth = np.where(np.isnan(depth), 0.0, depth)
     depth = np.where((depth < depth_min) | (depth > depth_max), 0.0, depth)
     return (depth / np.float32(depth_norm)).astype(np.float32)
