@@ -49,7 +49,7 @@ from tdcnet_jax import (
     sharding,
     visualize,
 )
-from tdcnet_jax.data import SYNTHETIC_DEFAULTS, files, pipeline, prepare, sources
+from tdcnet_jax.data import files, pipeline, prepare, sources
 from tdcnet_jax.data.preprocess import cv2  # imported there with the EXR codec enabled
 
 METHODS = ("model", "raw_depth", "inpainted_raw_depth")
@@ -765,13 +765,10 @@ def evaluate_checkpoint(ckpt: str | os.PathLike, data_config: Any, *,
         check_writable(out_dir)
     model, variables, _ = checkpointing.load(checkpoint)
     try:
-        synthetic = {**SYNTHETIC_DEFAULTS, **((config.get("data") or {}).get("synthetic") or {})}
-        for key, value in (("num_scenes", synthetic_scenes), ("seed", synthetic_seed),
-                           ("sensors", synthetic_sensors)):
-            synthetic[key] = synthetic[key] if value is None else value
-        prepare.ensure_prepared(data, specs, synthetic_scenes=int(synthetic["num_scenes"]),
-                                synthetic_seed=int(synthetic["seed"]),
-                                synthetic_sensors=str(synthetic["sensors"]))
+        given = {"num_scenes": synthetic_scenes, "seed": synthetic_seed,
+                 "sensors": synthetic_sensors}
+        prepare.ensure_prepared(data, specs, **prepare.synthetic_settings(
+            (config.get("data") or {}).get("synthetic"), given))
         # Every set opens before anything is evaluated: wrong use fails early.
         evaluator = Evaluator.for_test_sets(
             model, data, specs, batch_size, mesh=mesh, protocol=protocol,

@@ -89,7 +89,6 @@ def _evaluate(argv: Sequence[str]) -> None:
         logging.set_verbosity(logging.ERROR)
     from tdcnet_jax import config_validation, evaluation, host_memory, progress  # noqa: PLC0415
     from tdcnet_jax.configs import default  # noqa: PLC0415
-    from tdcnet_jax.data import SYNTHETIC_DEFAULTS  # noqa: PLC0415
 
     host_memory.retain_freed_memory()
     progress.set_quiet(FLAGS.quiet)
@@ -110,7 +109,7 @@ def _evaluate(argv: Sequence[str]) -> None:
             num_worst = int(config.get("num_worst_pictures", num_worst))
     data = (config or default.get_config()).data
     # Without --config the checkpoint's own generator settings name the synthetic scenes.
-    synthetic = {**SYNTHETIC_DEFAULTS, **(data.get("synthetic") or {})} if config else {}
+    synthetic = dict(data.get("synthetic") or {}) if config else {}
     done = evaluation.evaluate_checkpoint(
         FLAGS.ckpt, data, splits=splits, step=FLAGS.step, protocol=protocol,
         out_dir=FLAGS.out, force=FLAGS.force, num_pictures=num_pictures, num_worst=num_worst,

@@ -80,6 +80,16 @@ def _get(config: Any, key: str, default: Any = None) -> Any:
         return getattr(config, key, default)
 
 
+def synthetic_settings(*layers: Any) -> dict[str, Any]:
+    """``ensure_prepared``'s synthetic_* keyword arguments: ``SYNTHETIC_DEFAULTS`` overlaid by
+    each of ``layers`` in turn (``data.synthetic`` mappings; None and None values are skipped)."""
+    merged = dict(SYNTHETIC_DEFAULTS)
+    for layer in layers:
+        merged.update({k: v for k, v in dict(layer or {}).items() if v is not None})
+    return {"synthetic_scenes": int(merged["num_scenes"]), "synthetic_seed": int(merged["seed"]),
+            "synthetic_sensors": str(merged["sensors"])}
+
+
 def ensure_prepared(data_config: Any, specs: Sequence[str], *,
                     synthetic_scenes: int = SYNTHETIC_DEFAULTS["num_scenes"],
                     synthetic_seed: int = SYNTHETIC_DEFAULTS["seed"],
@@ -131,11 +141,9 @@ def ensure_datasets(data_config: Any) -> None:
 
     multi = jax.distributed.is_initialized()
     if not multi or jax.process_index() == 0:
-        syn = {**SYNTHETIC_DEFAULTS, **dict(_get(data_config, "synthetic", None) or {})}
         evals = sources.parse_eval_specs(data_config.eval)
         ensure_prepared(data_config, [data_config.train, *evals],
-                        synthetic_scenes=int(syn["num_scenes"]), synthetic_seed=int(syn["seed"]),
-                        synthetic_sensors=str(syn["sensors"]))
+                        **synthetic_settings(_get(data_config, "synthetic", None)))
     if multi:
         from jax.experimental import multihost_utils  # noqa: PLC0415
 
