@@ -19,8 +19,14 @@ import textwrap
 os.environ.setdefault("JAX_DEFAULT_PRNG_IMPL", "rbg")
 
 # XLA:CPU compile time, not run time, dominates these tiny programs: optimization level 0 about
-# halves it and computes the same functions. Set before JAX starts its backend.
-XLA_TEST_FLAGS = "--xla_backend_optimization_level=0"
+# halves it. Set before JAX starts its backend. Not for tests marked ``default_xla``: in a
+# process with this flag on two or more cores, jaxlib 0.10.2 computes the full model's
+# train-mode gradients up to 2e-2 (relative, max-abs) away from the same program at XLA's
+# default level, from op-by-op execution and from the official fixture, which agree to 1e-5
+# (on one core the flag computes the same). Those tests run in a child pytest without it.
+DEFAULT_XLA_CHILD = "TDCNET_TEST_DEFAULT_XLA"
+O0_FLAG = "--xla_backend_optimization_level=0"
+XLA_TEST_FLAGS = "" if os.environ.get(DEFAULT_XLA_CHILD) else O0_FLAG
 
 
 def xla_flags(devices: int = 1) -> str:
@@ -49,6 +55,32 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 IN_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def pytest_configure(config):
+    config.addinivalue_line(
+        "markers", "default_xla: runs in a child pytest at XLA's default optimization level "
+        "(numerics of the full model's train mode; see XLA_TEST_FLAGS)")
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_pyfunc_call(pyfuncitem):
+    """Runs a ``default_xla`` test in a child pytest without the test flags; its result is this
+    test's result."""
+    if pyfuncitem.get_closest_marker("default_xla") is None or os.environ.get(DEFAULT_XLA_CHILD):
+        return None
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")}
+    env[DEFAULT_XLA_CHILD] = "1"
+    env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split() if f != O0_FLAG)
+    proc = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-p", "no:xdist",
+         "--rootdir", str(pyfuncitem.config.rootpath), pyfuncitem.nodeid],
+        cwd=pyfuncitem.config.rootpath, env=env, capture_output=True, text=True, timeout=900)
+    summary = proc.stdout.strip().splitlines()[-1] if proc.stdout.strip() else ""
+    if proc.returncode != 0 or " passed" not in summary:
+        pytest.fail(f"in a child pytest at XLA's default optimization level ({summary}):\n"
+                    f"{proc.stdout[-6000:]}\n{proc.stderr[-2000:]}", pytrace=False)
+    return True
 
 
 def _missing(reason: str):

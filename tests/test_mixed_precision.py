@@ -59,6 +59,7 @@ def test_state_in_bf16_is_refused():
         train_lib.train_state_from_variables(model, tx, variables, jax.random.PRNGKey(0))
 
 
+@pytest.mark.default_xla
 def test_bf16_train_step_loss_and_gradients_close_to_float32_fixture(ref_cases_dir):
     """The fixture's loss (masked L2, the depth term of ``train_lib.loss_fn`` with beta 0) and
     its float32 gradients, made by the official code; our float32 model matches them to 1e-4

@@ -132,6 +132,7 @@ BN_FED_BIASES = {f"decoder.up{k}._net.{i}.bias" for k in range(1, 5) for i in (0
 ACCURATE_FIXTURE_PREFIXES = ("final.", "decoder.up4.", "decoder.up3.", "decoder.up2.up_net.1.")
 
 
+@pytest.mark.default_xla
 def test_train_mode_output_gradients_and_batch_stats(case):
     ref = np.load(case["root"] / "train_step.npz")
     model = create_model(drop_path_rate=0.0)  # how the fixture was made

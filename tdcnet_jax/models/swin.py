@@ -131,16 +131,19 @@ class WindowAttention(nn.Module):
                            ((2 * m - 1) ** 2, heads))
         qkv = linear(3 * c, self.dtype, "qkv")(x)
         qkv = qkv.reshape(*x.shape[:-1], 3, heads, head_dim)
-        q, k, v = qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :]
+        # (3, B, nH, nW, heads, N, d): with the heads beside the windows the two products have
+        # all batch dimensions leading, and XLA:CPU runs the forward's product-softmax-product as
+        # one fused kernel instead of transposing the logits.
+        q, k, v = jnp.moveaxis(qkv, (-3, -2), (0, -3))
         q = q * (head_dim ** -0.5)
-        logits = jnp.einsum("...qhd,...khd->...hqk", q, k).astype(jnp.float32)
+        logits = jnp.einsum("...qd,...kd->...qk", q, k).astype(jnp.float32)
         bias = table[relative_position_index(m).reshape(-1)].reshape(n, n, heads)
         logits = logits + bias.transpose(2, 0, 1)
         if mask is not None:
             logits = logits + mask[:, :, None]
         attn = softmax(logits).astype(self.dtype)
-        out = jnp.einsum("...hqk,...khd->...qhd", attn, v).reshape(*x.shape[:-1], c)
-        return linear(c, self.dtype, "proj")(out)
+        out = jnp.einsum("...qk,...kd->...qd", attn, v)
+        return linear(c, self.dtype, "proj")(jnp.moveaxis(out, -3, -2).reshape(*x.shape[:-1], c))
 
 
 class SwinBlock(nn.Module):
