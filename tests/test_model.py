@@ -64,6 +64,17 @@ def test_conv_transpose_2x2_equals_flax_conv_transpose():
     np.testing.assert_allclose(y[0, 2 * 3 + 1, 2 * 4 + 0],
                                np.asarray(x)[0, 3, 4] @ k[1, 0] + variables["params"]["bias"],
                                rtol=1e-5, atol=1e-5)
+    # Its hand-written gradient rule against autodiff of flax's transposed convolution.
+    weights = jax.random.normal(jax.random.PRNGKey(2), (2, 10, 14, 4))
+
+    def loss(module, params, x):
+        return jnp.sum(jnp.tanh(module.apply({"params": params}, x)) * weights)
+
+    for argnum in (0, 1):
+        ours_grad = jax.grad(lambda p, x: loss(ours, p, x), argnum)(variables["params"], x)
+        flax_grad = jax.grad(lambda p, x: loss(flax_ct, p, x), argnum)(variables["params"], x)
+        for a, b in zip(jax.tree.leaves(ours_grad), jax.tree.leaves(flax_grad), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
 
 def test_batchnorm_follows_pytorch_running_statistics():

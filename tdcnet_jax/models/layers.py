@@ -3,7 +3,8 @@
 Everything here follows the PyTorch semantics the published weights were trained with (BatchNorm
 running statistics, reflection padding), and is written so that its gradients are fast on every
 XLA backend: XLA:CPU computes the kernel gradient of a ``feature_group_count`` convolution and of a
-strided transposed convolution very slowly, so those two are expressed as slices and einsums.
+strided transposed convolution very slowly, so those two are expressed as slices and matrix
+products.
 (The plain convolutions are fast on CPU when compiled with ``tdcnet_jax.compiler_options``.)
 """
 
@@ -233,13 +234,51 @@ class PairedGroupConv(nn.Module):
         return out + bias.astype(self.dtype)
 
 
+@jax.custom_vjp
+def conv_transpose_2x2(x: jax.Array, taps: jax.Array) -> jax.Array:
+    """Every pixel of x (B, H, W, C) becomes a 2x2 block: out[b, 2h+k, 2w+l] = x[b, h, w] @
+    taps[k, l]; taps: (2, 2, C, O) -> (B, 2H, 2W, O).
+
+    One (B*H*W, C) x (C, 4*O) product. The rule below writes its gradients as the same kind of
+    products with the 2x2 taps gathered next to the channels, so every transposed copy moves
+    whole rows of 2*O values. Autodiff of the equivalent einsum lets XLA:CPU transpose the
+    output gradient element by element, in the kernel gradient most of all.
+    """
+    b, h, w, c = x.shape
+    y = x.reshape(b * h * w, c) @ _taps_matrix(taps)
+    y = y.reshape(b, h, w, 2, 2, -1).transpose(0, 1, 3, 2, 4, 5)
+    return y.reshape(b, 2 * h, 2 * w, -1)
+
+
+def _taps_matrix(taps: jax.Array) -> jax.Array:
+    """(2, 2, C, O) -> (C, 4*O), columns ordered (k, l, o)."""
+    return taps.transpose(2, 0, 1, 3).reshape(taps.shape[2], -1)
+
+
+def _conv_transpose_2x2_fwd(x, taps):
+    return conv_transpose_2x2(x, taps), (x, taps)
+
+
+def _conv_transpose_2x2_bwd(residuals, g):
+    x, taps = residuals
+    b, h, w, c = x.shape
+    # (B, 2H, 2W, O) -> (B*H*W, 4*O), columns ordered (k, l, o) as in _taps_matrix.
+    g = g.reshape(b, h, 2, w, 2, -1).transpose(0, 1, 3, 2, 4, 5).reshape(b * h * w, -1)
+    dx = (g @ _taps_matrix(taps).T).reshape(x.shape)
+    dtaps = (x.reshape(b * h * w, c).T @ g).reshape(c, 2, 2, -1).transpose(1, 2, 0, 3)
+    return dx, dtaps
+
+
+conv_transpose_2x2.defvjp(_conv_transpose_2x2_fwd, _conv_transpose_2x2_bwd)
+
+
 class ConvTranspose2x2(nn.Module):
     """``ConvTranspose2d(in, out, kernel_size=2, stride=2)``: every input pixel becomes a 2x2 block.
 
     The kernel is stored as ``flax.linen.ConvTranspose(features, (2, 2), strides=(2, 2),
     padding="VALID")`` stores it (shape (2, 2, in, out)), so the two are interchangeable; the
-    computation is one einsum, whose kernel gradient XLA:CPU computes far faster than that of a
-    strided transposed convolution.
+    computation is ``conv_transpose_2x2``, one matrix product, whose kernel gradient XLA:CPU
+    computes far faster than that of a strided transposed convolution.
 
     x: (B, H, W, in) -> (B, 2H, 2W, out).
     """
@@ -256,9 +295,7 @@ class ConvTranspose2x2(nn.Module):
         bias = self.param("bias", uniform_init(bound), (self.features,))
         # flax's (non-transposed) kernel layout is spatially flipped relative to the scatter taps.
         taps = kernel[::-1, ::-1].astype(self.dtype)
-        y = jnp.einsum("bhwc,klco->bhkwlo", x.astype(self.dtype), taps)
-        b, h, _, w, _, o = y.shape
-        y = y.reshape(b, 2 * h, 2 * w, o)
+        y = conv_transpose_2x2(x.astype(self.dtype), taps)
         return (y, bias) if return_bias else y + bias.astype(self.dtype)
 
 
