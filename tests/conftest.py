@@ -53,6 +53,10 @@ JAX_CACHE_DIR = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
 jax.config.update("jax_compilation_cache_dir", JAX_CACHE_DIR)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
+# The tests' tiny model (create_model keywords): one window of 4x4, one block per stage, 16
+# decoder features. Files add only what they change.
+TINY_MODEL = dict(embed_dim=8, depths=(1, 1, 1, 1), num_heads=(1, 1, 1, 1), window_size=4,
+                  decoder_features=16)
 IN_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import random_variables
+from conftest import TINY_MODEL, random_variables
 
 from configs import ablation
 from tdcnet_jax import checkpointing, schedules, train_lib
@@ -47,8 +47,7 @@ ROWS = {
 SCOPES = {("cnn", "swin"): ("resnet", "swin"), ("swin", "cnn"): ("swin", "resnet"),
           ("cnn", "cnn"): ("resnet_a", "resnet_b"), ("swin", "swin"): ("swin_a", "swin_b")}
 IN_CHANNELS = {"depth": 1, "rgb": 3, "rgbd": 4}
-TINY = dict(embed_dim=8, depths=(1, 1, 1, 1), num_heads=(1, 1, 1, 1), window_size=4,
-            decoder_features=16, stem_features=8, resnet_blocks=(1, 1, 1, 1))
+TINY = dict(TINY_MODEL, stem_features=8, resnet_blocks=(1, 1, 1, 1))
 H = W = 32
 
 

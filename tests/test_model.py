@@ -8,12 +8,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import TINY_MODEL
 
 from tdcnet_jax.models import MFFM, SwinBranch, create_model
 from tdcnet_jax.models.layers import BatchNorm, ConvTranspose2x2, PairedGroupConv
 
-TINY = dict(embed_dim=8, depths=(1, 1, 1, 1), num_heads=(1, 1, 1, 1), window_size=4,
-            decoder_features=16)
+TINY = dict(TINY_MODEL)
 
 
 def _inputs(key, b=2, h=32, w=48):

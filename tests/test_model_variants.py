@@ -13,15 +13,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import random_variables
+from conftest import TINY_MODEL, random_variables
 from flax import traverse_util
 
 from tdcnet_jax.models import TDCNet, create_model
 from tdcnet_jax.models.fusion import MultiScaleFusion, ffm
 from tdcnet_jax.models.tdcnet import branch_input
 
-TINY = dict(embed_dim=8, depths=(1, 1, 1, 1), num_heads=(1, 1, 1, 1), window_size=4,
-            decoder_features=16)
+TINY = dict(TINY_MODEL)
 IN_CHANNELS = {"depth": 1, "rgb": 3, "rgbd": 4}
 
 # ------------------------------------------------------------------ counts from layer shapes

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import TINY_MODEL
 from flax import traverse_util
 from test_train_lib import make_batch
 
@@ -15,8 +16,7 @@ from configs.default import get_config
 from tdcnet_jax import train_lib
 from tdcnet_jax.models import create_model
 
-TINY = dict(embed_dim=8, depths=(1, 1, 1, 1), num_heads=(1, 1, 1, 1), window_size=4,
-            decoder_features=16, stem_features=8, resnet_blocks=(1, 1, 1, 1), drop_path_rate=0.3)
+TINY = dict(TINY_MODEL, stem_features=8, resnet_blocks=(1, 1, 1, 1), drop_path_rate=0.3)
 
 
 def _loss_and_grads(model, variables, batch):

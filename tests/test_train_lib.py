@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import pytest
-from conftest import REPO_ROOT, run_python
+from conftest import REPO_ROOT, TINY_MODEL, run_python
 
 from configs.default import get_config
 from tdcnet_jax import inference, losses, metrics, schedules, train_lib
@@ -21,8 +21,7 @@ from tdcnet_jax.models import create_model
 H = W = 32
 BATCH = 4
 STEPS_PER_EPOCH = 150
-TINY = dict(embed_dim=8, depths=(1, 1, 1, 1), num_heads=(1, 1, 1, 1), window_size=4,
-            decoder_features=16, drop_path_rate=0.0)
+TINY = dict(TINY_MODEL, drop_path_rate=0.0)
 
 
 def make_batch(seed=0, b=BATCH, h=H, w=W):

@@ -7,14 +7,13 @@ import ml_collections
 import numpy as np
 import optax
 import pytest
+from conftest import TINY_MODEL
 from flax import traverse_util
 
 from tdcnet_jax import checkpointing, warm_start
 from tdcnet_jax.models import abstract_variables, create_model, model_config_dict
 
-TINY = dict(embed_dim=8, depths=(1, 1, 1, 1), num_heads=(1, 1, 1, 1), window_size=4,
-            decoder_features=16, stem_features=8, resnet_blocks=(1, 1, 1, 1),
-            drop_path_rate=0.0)
+TINY = dict(TINY_MODEL, stem_features=8, resnet_blocks=(1, 1, 1, 1), drop_path_rate=0.0)
 HW = (32, 32)
 
 
