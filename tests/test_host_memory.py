@@ -113,8 +113,8 @@ def test_freed_heap_goes_back_to_the_system_after_each_compile():
 
 
 # The PROBE's function on a numpy input, called directly (10 runs) and through on_device_now
-# (6 runs), after 2 warm-up runs each; prints the minor page faults during the runs and the
-# scratch size in pages.
+# (6 runs), after 2 warm-up runs each; prints the minor page faults of each run and the scratch
+# size in pages.
 NUMPY_PROBE = textwrap.dedent("""
     import json, resource
     from tdcnet_jax import host_memory
@@ -128,12 +128,12 @@ NUMPY_PROBE = textwrap.dedent("""
                                                          lambda: host_memory.on_device_now(x), 6)):
         for _ in range(2):
             f(prepare()).block_until_ready()
-        faults[name] = 0
+        faults[name] = []
         for _ in range(runs):
             arg = prepare()  # on_device_now's own copy of x is not counted: only the runs
             before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
             values[name] = float(f(arg))
-            faults[name] += resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+            faults[name].append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
     placed = host_memory.on_device_now({"a": x, "b": jnp.ones(3)})
     print(json.dumps(dict(faults=faults, values=values, scratch_pages=scratch // 4096,
                           placed=[type(v).__name__ for v in placed.values()],
@@ -143,18 +143,21 @@ NUMPY_PROBE = textwrap.dedent("""
 
 def test_numpy_inputs_put_on_the_device_first_reuse_the_scratch_memory():
     # A numpy input reaches the device asynchronously, so the computation starts on a worker
-    # thread, whose heap maps the scratch space afresh every run; placed and waited for first,
-    # it runs on the calling thread and reuses the retained heap. Which numpy runs start on a
-    # worker depends on timing (on a loaded machine as few as 2 of 10 did, alone all of them):
-    # the control asks for one at least. Placed first, the runs fault in at most a third of the
-    # scratch in all (seen on a loaded machine; mostly none).
+    # thread, whose heap maps the scratch space afresh: such a run faults in at least the whole
+    # scratch. Placed and waited for first, it runs on the calling thread and reuses the retained
+    # heap: no run faults in a whole scratch. Which numpy runs start on a worker depends on
+    # timing (on a loaded machine as few as 2 of 10 did, alone all of them): the control asks
+    # for one at least. glibc may still move one block of the retained heap past a small
+    # allocation left in its way, once or twice per process (seen: 128 MiB, a third of this
+    # scratch, in one run of 12, twice in a loaded CI run), never in every run.
     out = subprocess.run([sys.executable, "-c", NUMPY_PROBE], capture_output=True, text=True,
                          check=True, timeout=300,
                          env=dict(os.environ, TDCNET_RETAIN_HOST_MEMORY="1"))
     figures = json.loads(out.stdout.strip().splitlines()[-1])
     pages = figures["scratch_pages"]
     assert pages > 50_000, figures
-    assert figures["faults"]["numpy"] > pages, figures
-    assert figures["faults"]["on_device_now"] < 0.5 * pages, figures
+    assert max(figures["faults"]["numpy"]) >= pages, figures
+    assert max(figures["faults"]["on_device_now"]) < pages, figures
+    assert sum(figures["faults"]["on_device_now"]) < 1.5 * pages, figures
     assert figures["values"]["numpy"] == figures["values"]["on_device_now"], figures
     assert figures["placed"] == ["ArrayImpl", "ArrayImpl"] and figures["ready"], figures
