@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import TINY_MODEL
+from conftest import TINY_MODEL, random_variables
 from flax import traverse_util
 from test_train_lib import make_batch
 
@@ -33,13 +33,13 @@ def _loss_and_grads(model, variables, batch):
 def test_remat_gives_the_same_loss_and_gradients():
     batch = {k: jnp.asarray(v) for k, v in make_batch(seed=5, b=2).items()}
     plain = create_model(**TINY)
-    variables = plain.init(jax.random.PRNGKey(0), batch["rgb"][:1], batch["depth"][:1])
+    sample = (jax.random.PRNGKey(0), batch["rgb"][:1], batch["depth"][:1])
+    variables = random_variables(jax.eval_shape(plain.init, *sample), seed=0)
     loss0, grads0, stats0, _ = _loss_and_grads(plain, variables, batch)
     # Every block recomputed in the backward pass: the strongest policy.
     model = create_model(**TINY, remat="nothing_saveable")
     # Same parameter tree: remat changes how, not what, the network computes.
-    assert (jax.tree.structure(jax.eval_shape(model.init, jax.random.PRNGKey(0),
-                                              batch["rgb"][:1], batch["depth"][:1]))
+    assert (jax.tree.structure(jax.eval_shape(model.init, *sample))
             == jax.tree.structure(variables))
     loss, grads, stats, grad_fn = _loss_and_grads(model, variables, batch)
     # 4 BasicBlocks, 4 Swin blocks, 3 MFFMs and 4 decoder blocks, each recomputed once.
