@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from flax import traverse_util
 
+from tdcnet_jax import compiler_options
 from tdcnet_jax.convert import _to_flax_layout, from_torch_state_dict, torch_name
 from tdcnet_jax.models import MFFM, Decoder, TDCNet, UpSampleBlock, create_model
 from tdcnet_jax.models.swin import PatchEmbed, PatchMerging, SwinBlock
@@ -122,57 +123,77 @@ def test_eval_output_and_every_intermediate(case):
 # Conv biases feeding a train-mode BatchNorm: their true gradient is exactly zero.
 BN_FED_BIASES = {f"decoder.up{k}._net.{i}.bias" for k in range(1, 5) for i in (0, 3)} | {
     f"decoder.up{k}.up_net.0.bias" for k in range(1, 5)} | {"final.0.bias"}
-# Where the fixture is accurate to the 1e-3 bound. The fixture's gradients are float32; the official
-# code run in float64 on the same state and inputs (measured on a 2-core Zen 5 VM, torch 2.13)
-# puts them up to 4.8e-2 (max-abs, of max |g|) away from exact, most of all upstream of
-# decoder.up2.up_net.1, a BatchNorm with eps = 128 (the official quirk) whose backward pass cancels
-# about three digits on this fixture, and 1.2e-3 away at that BatchNorm's own bias gradient (a
-# sum over every pixel). Our model in float64 reproduces the official float64 gradients to 3.3e-7,
-# all of them; in float32, to 1.8e-3 (the float32 rounding of each side, which differs between
-# CPUs). So the 1e-3 bound is asserted on the 24 tensors where the fixture is within 2e-4 of the
-# float64 gradients, and the loose bounds below, the fixture's own accuracy, elsewhere.
+# The fixture's gradients are float32. The official code run in float64 on the same state and
+# inputs puts them up to 4.8e-2 (max-abs, of max |g|; 7.5e-3 Frobenius) away from exact, upstream
+# of decoder.up2.up_net.1, a BatchNorm with eps = 128 (the official quirk) whose backward pass
+# cancels about three digits on this fixture, and within 2e-4 on the 24 tensors below. Upstream of
+# it any float32 rounding is amplified, so how far a float32 gradient lands there depends on the
+# CPU and the compiler's kernels (on a 2-core Zen 3 VM, jaxlib 0.10.2: 2.7e-1 max-abs, 2.4e-2
+# Frobenius with the trainer's compiler options; 1.4e-2 and 3.6e-3 without YNNPACK). So the model
+# is held to the fixture in float64 (our float64 gradients reproduce the official float64 ones to
+# 3.3e-7), and the float32 gradients, compiled as the trainer compiles them, to our float64 ones.
 ACCURATE_FIXTURE_PREFIXES = ("final.", "decoder.up4.", "decoder.up3.",
                              "decoder.up2.up_net.1.weight")
+
+
+def _train_mode_step(case, ref, dtype, xla_options):
+    """Masked L2 loss of one train-mode forward on the fixture in ``dtype`` -> (loss, output,
+    new batch stats, flat gradients by official name)."""
+    model = create_model(drop_path_rate=0.0, dtype=dtype)  # how the fixture was made
+    variables = jax.tree.map(lambda a: jnp.asarray(a, dtype), case["variables"])
+    rgb, depth, gt = (jnp.asarray(a, dtype) for a in (case["rgb"], case["depth"], ref["gt"]))
+    mask = jnp.asarray(ref["loss_mask"])
+
+    def loss_fn(params):
+        out, updates = model.apply({"params": params, "batch_stats": variables["batch_stats"]},
+                                   rgb, depth, train=True, mutable=["batch_stats"])
+        err = jnp.where(mask, (out - gt) ** 2, 0.0)
+        return err.sum() / mask.sum(), (out, updates["batch_stats"])
+
+    params = variables["params"]
+    step = jax.jit(jax.value_and_grad(loss_fn, has_aux=True)).trace(params).lower()
+    (loss, (out, new_stats)), grads = step.compile(xla_options)(params)
+    by_name = {torch_name(p): (p, np.asarray(g, np.float64))
+               for p, g in traverse_util.flatten_dict(grads).items()}
+    return loss, out, new_stats, by_name
+
+
+def _fro(ours, ref) -> float:
+    return float(np.linalg.norm(ours - ref) / np.linalg.norm(ref))
 
 
 @pytest.mark.default_xla
 def test_train_mode_output_gradients_and_batch_stats(case):
     ref = np.load(case["root"] / "train_step.npz")
-    model = create_model(drop_path_rate=0.0)  # how the fixture was made
-    gt = jnp.asarray(ref["gt"])
-    mask = jnp.asarray(ref["loss_mask"])
-    batch_stats = case["variables"]["batch_stats"]
-
-    def loss_fn(params):
-        out, updates = model.apply({"params": params, "batch_stats": batch_stats}, case["rgb"],
-                                   case["depth"], train=True, mutable=["batch_stats"])
-        err = jnp.where(mask, (out - gt) ** 2, 0.0)
-        return err.sum() / mask.sum(), (out, updates["batch_stats"])
-
-    (loss, (out, new_stats)), grads = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(
-        case["variables"]["params"])
+    # As train_lib.make_train_step compiles it. (XLA's defaults, which give both convolutions and
+    # reductions to YNNPACK, computed decoder.up4._net.3.weight 1.0e-2 away from float64 on a Zen
+    # 3 VM, jaxlib 0.10.2; either library alone, or these options, within 5e-6.)
+    loss, out, new_stats, grads = _train_mode_step(case, ref, jnp.float32,
+                                                   compiler_options.for_platform())
     assert rel_err(out, ref["out"][:, 0]) < 1e-4
     assert abs(float(loss) - float(ref["loss"])) <= 1e-4 * abs(float(ref["loss"]))
-
-    flat_grads = traverse_util.flatten_dict(grads)
-    assert len(flat_grads) == sum(k.startswith("grad/") for k in ref.files)
-    by_name = {torch_name(p): (p, g) for p, g in flat_grads.items()}
+    assert len(grads) == sum(k.startswith("grad/") for k in ref.files)
     for name in BN_FED_BIASES:
-        path, g = by_name[name]
-        weight = by_name[name.replace(".bias", ".weight")][1]
-        assert float(jnp.abs(g).max()) < 1e-6 * float(jnp.abs(weight).max()), name
+        weight = grads[name.replace(".bias", ".weight")][1]
+        assert np.abs(grads[name][1]).max() < 1e-6 * np.abs(weight).max(), name
+
+    with jax.enable_x64(True):
+        _, _, _, grads64 = _train_mode_step(case, ref, jnp.float64, {})
     n_strict = 0
-    for name, (path, g) in by_name.items():
+    for name, (path, g64) in grads64.items():
         if name in BN_FED_BIASES:
             continue
-        want = _to_flax_layout(path, ref[f"grad/{name}"], g.shape)
-        err = rel_err(g, want)
+        want = _to_flax_layout(path, ref[f"grad/{name}"], g64.shape).astype(np.float64)
+        g32 = grads[name][1]
         if name.startswith(ACCURATE_FIXTURE_PREFIXES):
             n_strict += 1
-            assert err < 1e-3, f"gradient of {name}: relative error {err:.2e}"
+            assert rel_err(g64, want) < 1e-3, f"float64 gradient of {name} vs the fixture"
+            assert rel_err(g32, g64) < 1e-4, f"float32 gradient of {name} vs float64"
         else:
-            fro = float(np.linalg.norm(np.asarray(g, np.float64) - want) / np.linalg.norm(want))
-            assert err < 5e-2 and fro < 1e-2, f"gradient of {name}: {err:.2e} max, {fro:.2e} fro"
+            err, fro = rel_err(g64, want), _fro(g64, want)
+            assert err < 5e-2 and fro < 1e-2, (
+                f"float64 gradient of {name} vs the fixture: {err:.2e} max, {fro:.2e} fro")
+        assert _fro(g32, g64) < 5e-2, f"float32 gradient of {name} vs float64 (Frobenius)"
     assert n_strict == 24
 
     flat_stats = traverse_util.flatten_dict(new_stats)
