@@ -167,7 +167,7 @@ def test_train_mode_output_gradients_and_batch_stats(case):
     ref = np.load(case["root"] / "train_step.npz")
     # As train_lib.make_train_step compiles it. (XLA's defaults, which give both convolutions and
     # reductions to YNNPACK, computed decoder.up4._net.3.weight 1.0e-2 away from float64 on a Zen
-    # 3 VM, jaxlib 0.10.2; either library alone, or these options, within 5e-6.)
+    # 3 VM, jaxlib 0.10.2; these options, 1.7e-6 at most on these 24 tensors.)
     loss, out, new_stats, grads = _train_mode_step(case, ref, jnp.float32,
                                                    compiler_options.for_platform())
     assert rel_err(out, ref["out"][:, 0]) < 1e-4
