@@ -8,12 +8,12 @@ full step both ways; the README's "Speed on CPU" has the figures).
 So on CPU the library fusions are chosen explicitly (``CPU_LIBRARY_FUSIONS``), without
 convolutions. That also avoids an accuracy loss: with YNNPACK taking both the convolutions and the
 reductions, jaxlib 0.10.2 on an AVX2 CPU computed part of the model's gradients about 1e-2 away
-from float64 (``tests/test_model_parity.py`` holds the trainer's compilation to float64).
+from float64 (``tests/test_model_parity.py`` holds these options' gradients to float64).
 
 The options are per compilation (``jax.jit(..., compiler_options=...)``): they change nothing
 else in the process, and a researcher's own ``jax.jit`` can pass ``for_platform("cpu")`` to get
-the same. They are left out when ``XLA_FLAGS`` already sets the
-YNNPACK fusions (the user's choice wins) and when this jaxlib does not know them.
+the same. They are left out when ``XLA_FLAGS`` already sets the YNNPACK fusions (the user's
+choice wins) and when this jaxlib does not know them.
 
 ``memory_optimized=True`` adds XLA:CPU's memory-optimized instruction scheduler
 (``CPU_MEMORY_SCHEDULER``; train steps get it through ``config.cpu_train_schedule``, whose

@@ -131,7 +131,7 @@ BN_FED_BIASES = {f"decoder.up{k}._net.{i}.bias" for k in range(1, 5) for i in (0
 # CPU and the compiler's kernels (on a 2-core Zen 3 VM, jaxlib 0.10.2: 2.7e-1 max-abs, 2.4e-2
 # Frobenius with the trainer's compiler options; 1.4e-2 and 3.6e-3 without YNNPACK). So the model
 # is held to the fixture in float64 (our float64 gradients reproduce the official float64 ones to
-# 3.3e-7), and the float32 gradients, compiled as the trainer compiles them, to our float64 ones.
+# 3.3e-7), and the float32 gradients, compiled with the trainer's options, to our float64 ones.
 ACCURATE_FIXTURE_PREFIXES = ("final.", "decoder.up4.", "decoder.up3.",
                              "decoder.up2.up_net.1.weight")
 
@@ -165,9 +165,10 @@ def _fro(ours, ref) -> float:
 @pytest.mark.default_xla
 def test_train_mode_output_gradients_and_batch_stats(case):
     ref = np.load(case["root"] / "train_step.npz")
-    # As train_lib.make_train_step compiles it. (XLA's defaults, which give both convolutions and
+    # With the library fusions train_lib.make_train_step compiles with (its memory-optimized
+    # scheduler gave the same gradients). XLA's defaults, which give both convolutions and
     # reductions to YNNPACK, computed decoder.up4._net.3.weight 1.0e-2 away from float64 on a Zen
-    # 3 VM, jaxlib 0.10.2; these options, 1.7e-6 at most on these 24 tensors.)
+    # 3 VM, jaxlib 0.10.2; these options, 1.7e-6 at most on the 24 strict tensors.
     loss, out, new_stats, grads = _train_mode_step(case, ref, jnp.float32,
                                                    compiler_options.for_platform())
     assert rel_err(out, ref["out"][:, 0]) < 1e-4
