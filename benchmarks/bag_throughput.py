@@ -5,7 +5,7 @@
 
 Writes a ROS bag (``--ros 2``: a ROS 2 folder, ``1``: a ROS 1 .bag) of rendered synthetic
 frames at ``--hw`` (bgr8 colour, 16UC1 depth aligned to it, camera info, 30 Hz), then completes
-it with ``tdcnet_jax.bags.complete_bag`` and a ``DepthCompleter`` (random weights of the
+it with ``tdcnet_jax.predict.ros_bags.complete_bag`` and a ``DepthCompleter`` (random weights of the
 ``--model`` architecture at its 240 x 320 / 96 x 128 input; throughput does not depend on the
 weights' values), after a warm-up call so that compilation is not timed. Prints frames/s of the
 whole bag pass and of the model calls alone on the same frames (the difference is bag reading,
@@ -23,11 +23,12 @@ import time
 import numpy as np
 from flax import traverse_util
 
-from tdcnet_jax import bags, checkpointing, host_memory
+from tdcnet_jax import checkpoints
 from tdcnet_jax.data.synthetic import scenes as sc
 from tdcnet_jax.data.synthetic import sensor as ss
 from tdcnet_jax.models import abstract_variables, create_model, model_config_dict
-from tdcnet_jax.predict import DepthCompleter
+from tdcnet_jax.predict import DepthCompleter, ros_bags
+from tdcnet_jax.runtime import host_memory
 
 MODELS = {
     "official": (dict(), (240, 320)),
@@ -58,7 +59,7 @@ def write_bag(path: pathlib.Path, frames, ros1: bool) -> None:
 
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
     ser = ts.serialize_ros1 if ros1 else ts.serialize_cdr
-    image, header_t, time_t = (ts.types[bags.IMAGE], ts.types["std_msgs/msg/Header"],
+    image, header_t, time_t = (ts.types[ros_bags.IMAGE], ts.types["std_msgs/msg/Header"],
                                ts.types["builtin_interfaces/msg/Time"])
 
     def header(t):
@@ -67,8 +68,8 @@ def write_bag(path: pathlib.Path, frames, ros1: bool) -> None:
         return header_t(stamp=stamp, frame_id="camera_color_optical_frame", **extra)
 
     with (Writer1(path) if ros1 else Writer2(path, version=8)) as writer:
-        c = writer.add_connection("/camera/color/image_raw", bags.IMAGE, typestore=ts)
-        d = writer.add_connection("/camera/aligned_depth_to_color/image_raw", bags.IMAGE,
+        c = writer.add_connection("/camera/color/image_raw", ros_bags.IMAGE, typestore=ts)
+        d = writer.add_connection("/camera/aligned_depth_to_color/image_raw", ros_bags.IMAGE,
                                   typestore=ts)
         for k, (rgb, depth) in enumerate(frames):
             t = 10**9 + k * 33_333_333
@@ -76,10 +77,10 @@ def write_bag(path: pathlib.Path, frames, ros1: bool) -> None:
             bgr = np.ascontiguousarray(rgb[..., ::-1])
             writer.write(c, t, ser(image(header=header(t), height=h, width=w, encoding="bgr8",
                                          is_bigendian=0, step=3 * w,
-                                         data=bgr.reshape(-1)), bags.IMAGE))
+                                         data=bgr.reshape(-1)), ros_bags.IMAGE))
             writer.write(d, t, ser(image(header=header(t), height=h, width=w, encoding="16UC1",
                                          is_bigendian=0, step=2 * w,
-                                         data=depth.view(np.uint8).reshape(-1)), bags.IMAGE))
+                                         data=depth.view(np.uint8).reshape(-1)), ros_bags.IMAGE))
 
 
 def main() -> None:
@@ -101,7 +102,7 @@ def main() -> None:
         for p, leaf in traverse_util.flatten_dict(abstract_variables(model)).items()})
     with tempfile.TemporaryDirectory() as tmp:
         tmp = pathlib.Path(tmp)
-        ckpt = checkpointing.save_model(tmp / "ckpt", variables, {
+        ckpt = checkpoints.save_model(tmp / "ckpt", variables, {
             "model": model_config_dict(model),
             "data": {"image_size": list(image_size), "depth_min": 0.0, "depth_max": 10.0}})
         completer = DepthCompleter.from_checkpoint(ckpt)
@@ -120,7 +121,7 @@ def main() -> None:
             chunk = metres[i:i + args.batch_size]
             complete([m[0] for m in chunk], [m[1] for m in chunk])
         model_s = time.perf_counter() - start
-        summary = bags.complete_bag(complete, src, tmp / ("out.bag" if args.ros == 1 else "out"),
+        summary = ros_bags.complete_bag(complete, src, tmp / ("out.bag" if args.ros == 1 else "out"),
                                     batch_size=args.batch_size, log=lambda s: None)
     print(f"load average {os.getloadavg()}; {args.model} model at {image_size[1]}x"
           f"{image_size[0]}, frames {hw[1]}x{hw[0]}, ROS {args.ros}, batch {args.batch_size}")

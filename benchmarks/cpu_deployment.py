@@ -5,10 +5,10 @@ bf16) against the official PyTorch model (fp32, and bf16 autocast + channels_las
 
 All run the same weights (the official model's random init, converted) at 240x320
 (``--height``, ``--width``). Rows:
-- ``jax fp32``: the jitted eval forward (``tdcnet_jax.compiler_options``); with ``--onednn``
+- ``jax fp32``: the jitted eval forward (``tdcnet_jax.runtime.compiler_options``); with ``--onednn``
   also with XLA's oneDNN convolution fusion (``compiler_options.ONEDNN_CONV_OPTION``).
 - ``openvino fp32`` / ``openvino bf16``: the exported graph (``tdcnet_jax.export``) run by
-  ``tdcnet_jax.openvino_runtime``, forward only, and ``end-to-end``: camera frames in (uint8
+  ``tdcnet_jax.export.openvino_runtime``, forward only, and ``end-to-end``: camera frames in (uint8
   RGB and uint16 depth at 480x640), the preprocessing of ``DepthCompleter`` (range cut, resizes,
   scaling), the forward, and the resize back to 480x640 out.
 - ``torch fp32`` / ``torch bf16-autocast+channels_last``: the official model's forward on
@@ -84,11 +84,11 @@ def main():
     import onnx
     import torch
 
-    from tdcnet_jax import compiler_options
-    from tdcnet_jax.convert import from_torch_state_dict
+    from tdcnet_jax.checkpoints.convert import from_torch_state_dict
     from tdcnet_jax.export import tdcnet_to_onnx
+    from tdcnet_jax.export.openvino_runtime import OpenVINOModel
     from tdcnet_jax.models import TDCNet
-    from tdcnet_jax.openvino_runtime import OpenVINOModel
+    from tdcnet_jax.runtime import compiler_options
 
     threads = os.cpu_count() or 1
     torch.set_num_threads(threads)

@@ -4,7 +4,7 @@
 
 For each of (float32, bfloat16) x (train step, eval forward) a fresh process (so that each peak
 memory figure is its own) builds the default TDCNet with ``config.model.dtype`` set, compiles the
-jitted step (``train_lib.make_train_step`` / ``make_eval_step``, the project's compiler options)
+jitted step (``steps.make_train_step`` / ``make_eval_step``, the project's compiler options)
 on synthetic data, runs warm-up steps and times the median. Prints img/s, the median step, the
 compile time, XLA's temp buffer size, and the peak memory: the device's ``peak_bytes_in_use``
 where the backend reports it (GPU, TPU), the process's peak RSS otherwise. The last line is a JSON
@@ -29,14 +29,15 @@ from train_step import peak_rss_mib, synthetic_batch, xla_memory_mib  # noqa: E4
 
 
 def measure(mode: str, dtype: str, args) -> dict:
-    from tdcnet_jax import host_memory
+    from tdcnet_jax.runtime import host_memory
 
     host_memory.retain_freed_memory()
     import jax
 
     from configs.default import get_config
-    from tdcnet_jax import schedules, sharding, train_lib
     from tdcnet_jax.models import create_model
+    from tdcnet_jax.runtime import sharding
+    from tdcnet_jax.training import schedules, steps
 
     config = get_config()
     config.model.dtype = dtype
@@ -45,12 +46,12 @@ def measure(mode: str, dtype: str, args) -> dict:
     tx, lr_fn = schedules.create_optimizer(config.optim, steps_per_epoch=1000)
     mesh = sharding.create_mesh()
     sharding.check_batch_size(args.batch, mesh)
-    state = train_lib.create_train_state(model, tx, jax.random.PRNGKey(0),
+    state = steps.create_train_state(model, tx, jax.random.PRNGKey(0),
                                          (args.height, args.width), lr_fn=lr_fn, mesh=mesh)
     batch = sharding.host_to_global(synthetic_batch(args.batch, args.height, args.width), mesh)
     beta = np.float32(config.loss.alpha)
     if mode == "train":
-        step = train_lib.make_train_step(config.loss, mesh=mesh)
+        step = steps.make_train_step(config.loss, mesh=mesh)
         t0 = time.perf_counter()
         compiled = step.jitted.lower(state, batch, beta).compile()
 
@@ -59,7 +60,7 @@ def measure(mode: str, dtype: str, args) -> dict:
             float(out["loss"])  # waits for the step
             return state
     else:
-        step = train_lib.make_eval_step(config.loss, mesh=mesh)
+        step = steps.make_eval_step(config.loss, mesh=mesh)
         t0 = time.perf_counter()
         compiled = step.lower(state, batch).compile()
 

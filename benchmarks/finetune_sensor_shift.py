@@ -73,7 +73,7 @@ def base_config(args, folder: pathlib.Path, tfds_dir: pathlib.Path):
 
 
 def train(config, workdir: pathlib.Path, init_from: str = "") -> dict:
-    from tdcnet_jax import trainer  # noqa: PLC0415
+    from tdcnet_jax.training import trainer  # noqa: PLC0415
 
     config.init_from = init_from
     return trainer.train_and_evaluate(config, workdir)
@@ -107,7 +107,7 @@ def main() -> None:
     args = parser.parse_args()
     out = pathlib.Path(args.out).absolute()
     pre_dir, ft_dir = out / f"pre_{args.pre_sensor}", out / f"ft_{args.ft_sensor}"
-    from tdcnet_jax import host_memory  # noqa: PLC0415
+    from tdcnet_jax.runtime import host_memory  # noqa: PLC0415
 
     host_memory.retain_freed_memory()
     stages = (["data", "pretrain", "finetune", "scratch", "report"] if args.stage == "all"

@@ -23,10 +23,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tdcnet_jax import compiler_options
 from tdcnet_jax.batch import example_batch
-from tdcnet_jax.convert import from_torch_state_dict
+from tdcnet_jax.checkpoints.convert import from_torch_state_dict
 from tdcnet_jax.models import TDCNet
+from tdcnet_jax.runtime import compiler_options
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from official_torch import DEFAULT_OFFICIAL_REPO, official_model_class  # noqa: E402

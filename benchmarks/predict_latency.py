@@ -24,7 +24,7 @@ from flax import traverse_util
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from tdcnet_jax.convert import OFFICIAL_DATA_CONFIG  # noqa: E402
+from tdcnet_jax.checkpoints.convert import OFFICIAL_DATA_CONFIG  # noqa: E402
 from tdcnet_jax.data.synthetic import scenes as synthetic_scenes  # noqa: E402
 from tdcnet_jax.data.synthetic import sensor as synthetic_sensor  # noqa: E402
 from tdcnet_jax.models import TDCNet, abstract_variables  # noqa: E402

@@ -2,7 +2,7 @@
 
     python benchmarks/train_step.py --batch 8 --height 240 --width 320 --json [--dtype bfloat16]
 
-Times the default (official-size) TDCNet's jitted ``train_lib`` step on synthetic data and
+Times the default (official-size) TDCNet's jitted ``steps`` step on synthetic data and
 prints the median img/s after warm-up, the compile time and the peak memory. When torch is
 installed and ``--official_repo`` points at a checkout or bare git mirror of the official
 TDCNet repository, the same step of the official PyTorch model (built at run time from that
@@ -10,8 +10,8 @@ repository's ``models/*.py``; nothing of it is copied here) is timed in the same
 same-machine ratio. The last line printed is a JSON object with ``img_per_s``.
 
 Each measurement runs in its own fresh process, one after the other: JAX as train.py runs it
-(``tdcnet_jax.host_memory.retain_freed_memory()``; ``--jax_malloc default`` leaves glibc and
-dispatch as they are; the step compiled with ``tdcnet_jax.compiler_options``, which
+(``tdcnet_jax.runtime.host_memory.retain_freed_memory()``; ``--jax_malloc default`` leaves glibc and
+dispatch as they are; the step compiled with ``tdcnet_jax.runtime.compiler_options``, which
 ``--xla_cpu_fusions`` overrides), torch as the official code runs (default malloc) and, with
 ``--torch_malloc both``, torch again with the same glibc settings as ours
 (``host_memory.keep_freed_heap()``), so that neither side's figure owes anything to the other's
@@ -90,26 +90,27 @@ def per_step_median(step_usage: list) -> tuple[float, float]:
 
 
 def bench_jax(args) -> dict:
-    from tdcnet_jax import host_memory
+    from tdcnet_jax.runtime import host_memory
 
     retained = args.jax_malloc == "retain" and host_memory.retain_freed_memory()
     import jax
 
     from configs.default import get_config
-    from tdcnet_jax import compiler_options, schedules, sharding, train_lib
     from tdcnet_jax.models import create_model
+    from tdcnet_jax.runtime import compiler_options, sharding
+    from tdcnet_jax.training import schedules, steps
 
     config = get_config()
     config.model.dtype = args.dtype
     config.model.remat = args.remat
     config.cpu_train_schedule = args.cpu_train_schedule
-    memory_optimized = train_lib.memory_optimized_schedule(config)  # as train.py compiles it
+    memory_optimized = steps.memory_optimized_schedule(config)  # as train.py compiles it
     model = create_model(config.model)
     tx, lr_fn = schedules.create_optimizer(config.optim, steps_per_epoch=1000)
     mesh = sharding.create_mesh()
     sharding.check_batch_size(args.batch, mesh)
     t0 = time.perf_counter()
-    state = train_lib.create_train_state(model, tx, jax.random.PRNGKey(0),
+    state = steps.create_train_state(model, tx, jax.random.PRNGKey(0),
                                          (args.height, args.width), lr_fn=lr_fn, mesh=mesh)
     jax.block_until_ready(state)
     init_s = time.perf_counter() - t0
@@ -129,7 +130,7 @@ def bench_jax(args) -> dict:
     for option in args.xla_option:
         key, _, value = option.partition("=")
         xla_options = {**xla_options, key: {"true": True, "false": False}.get(value, value)}
-    step = train_lib.make_train_step(config.loss, mesh=mesh, xla_options=xla_options)
+    step = steps.make_train_step(config.loss, mesh=mesh, xla_options=xla_options)
     batch = sharding.host_to_global(example_batch(args.batch, args.height, args.width), mesh)
     beta = np.float32(config.loss.alpha)
 
@@ -180,7 +181,7 @@ def bench_jax(args) -> dict:
 
 
 def _torch_smooth_loss(torch, pred, gt, k, mask):
-    """The smooth loss of tdcnet_jax.losses (docs/protocol.md 2b) written in torch, for timing."""
+    """The smooth loss of tdcnet_jax.objective.losses (docs/protocol.md 2b) written in torch, for timing."""
     b, h, w = pred.shape
     u = torch.arange(w, dtype=pred.dtype).view(1, 1, w)
     v = torch.arange(h, dtype=pred.dtype).view(1, h, 1)
@@ -203,7 +204,7 @@ def _torch_smooth_loss(torch, pred, gt, k, mask):
 def bench_torch(args) -> dict:
     retained = False
     if args.child == "torch_retain":
-        from tdcnet_jax import host_memory
+        from tdcnet_jax.runtime import host_memory
 
         retained = host_memory.keep_freed_heap()
     import torch
@@ -269,7 +270,7 @@ def main() -> None:
     p.add_argument("--xla_cpu_fusions", default="",
                    help="YNNPACK library fusions on CPU, e.g. 'individual_dot,reduce' or "
                         "'none'; 'xla_default' compiles with XLA's defaults; empty: the "
-                        "project's (tdcnet_jax.compiler_options)")
+                        "project's (tdcnet_jax.runtime.compiler_options)")
     p.add_argument("--onednn", action="store_true",
                    help="add XLA's oneDNN convolution fusion (compiler_options.ONEDNN_CONV_OPTION)")
     p.add_argument("--xla_option", action="append", default=[], metavar="KEY=VALUE",

@@ -69,9 +69,10 @@ def main() -> None:
         import pyrealsense2 as rs  # noqa: PLC0415
     except ImportError:
         raise SystemExit("this example needs pyrealsense2: pip install -e '.[camera]'") from None
-    from tdcnet_jax import host_memory, visualize  # noqa: PLC0415
     from tdcnet_jax.data import preprocess  # noqa: PLC0415
+    from tdcnet_jax.evaluation import visualize  # noqa: PLC0415
     from tdcnet_jax.predict import DepthCompleter  # noqa: PLC0415
+    from tdcnet_jax.runtime import host_memory  # noqa: PLC0415
 
     host_memory.retain_freed_memory()
     completer = DepthCompleter.from_checkpoint(args.ckpt)

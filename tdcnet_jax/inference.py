@@ -24,7 +24,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from tdcnet_jax import compiler_options, host_memory, sharding
+from tdcnet_jax.runtime import compiler_options, host_memory, sharding
 
 # Traces of the jitted forward by (model, depth_norm, mesh, rgb batch shape): one each if every
 # batch shape compiles once.

@@ -15,8 +15,9 @@ import pytest
 from conftest import TINY_MODEL, random_variables
 
 from configs import ablation
-from tdcnet_jax import checkpointing, schedules, train_lib
+from tdcnet_jax import checkpoints
 from tdcnet_jax.models import create_model
+from tdcnet_jax.training import schedules, steps
 
 ABLATIONS = sorted(ablation.ROWS)
 
@@ -107,7 +108,7 @@ def test_each_config_trains_a_few_steps_with_its_variant(name, batches, syntheti
     # trainer run below): XLA:CPU takes ~10 s per variant to compile the init's random numbers.
     abstract = jax.eval_shape(model.init, jax.random.PRNGKey(0), jnp.zeros((1, H, W, 3)),
                               jnp.zeros((1, H, W)))
-    state = train_lib.train_state_from_variables(model, tx, random_variables(abstract, seed=0),
+    state = steps.train_state_from_variables(model, tx, random_variables(abstract, seed=0),
                                                  jax.random.PRNGKey(1), lr_fn=lr_fn)
     params = state.params
     pair = (config.model.backbone_a, config.model.backbone_b)
@@ -122,7 +123,7 @@ def test_each_config_trains_a_few_steps_with_its_variant(name, batches, syntheti
         firsts[scope] = (path, np.asarray(first))
 
     scheduler = schedules.LossRatioScheduler.from_config(config.loss)
-    step = train_lib.make_train_step(config.loss)
+    step = steps.make_train_step(config.loss)
     losses = []
     for batch in batches:
         state, step_metrics = step(state, batch, scheduler.beta)
@@ -152,7 +153,7 @@ def test_beta_follows_the_row_loss_rule(name):
 
 
 def test_a_variant_trains_and_its_checkpoint_restores_it(synthetic_tfds, tmp_path):
-    from tdcnet_jax import trainer  # noqa: PLC0415
+    from tdcnet_jax.training import trainer  # noqa: PLC0415
 
     config = _tiny(load("backbone_swin_swin"), synthetic_tfds)
     summary = trainer.train_and_evaluate(config, tmp_path, max_steps=2)
@@ -162,14 +163,14 @@ def test_a_variant_trains_and_its_checkpoint_restores_it(synthetic_tfds, tmp_pat
     assert len(losses) == 2 and np.all(np.isfinite(losses))
     assert [s["train/skipped"] for s in steps if "train/skipped" in s] == [0.0, 0.0]
     assert all(s["train/grad_norm"] > 0 for s in steps if "train/grad_norm" in s)
-    model, variables, saved = checkpointing.load(tmp_path)
+    model, variables, saved = checkpoints.load(tmp_path)
     assert (model.backbone_a, model.backbone_b) == ("swin", "swin")
     assert saved["model"]["backbone_a"] == "swin"
     assert {"swin_a", "swin_b", "fusion"} <= set(variables["params"])
     # Both branches were trained: their first layers moved from the initial values (the same
     # init the trainer ran, from config.seed; its compiled program comes from the cache).
     tx, _ = schedules.create_optimizer(config.optim, steps_per_epoch=10)
-    init = train_lib.create_train_state(model, tx, jax.random.PRNGKey(config.seed), (H, W))
+    init = steps.create_train_state(model, tx, jax.random.PRNGKey(config.seed), (H, W))
     for scope in ("swin_a", "swin_b"):
         trained = np.asarray(variables["params"][scope]["patch_embed"]["proj"]["kernel"])
         initial = np.asarray(init.params[scope]["patch_embed"]["proj"]["kernel"])

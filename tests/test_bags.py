@@ -11,7 +11,7 @@ from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_typestore
 
-from tdcnet_jax import bags
+from tdcnet_jax.predict import ros_bags
 
 H, W = 12, 16
 K = np.array([[20.0, 0, 7.5], [0, 21.0, 5.5], [0, 0, 1]])
@@ -30,7 +30,7 @@ def frames(n=3):
 def _image(ts, header, array, encoding):
     flat = np.ascontiguousarray(array)
     row = flat.shape[1] * (flat.shape[2] if flat.ndim == 3 else 1) * flat.dtype.itemsize
-    return ts.types[bags.IMAGE](header=header, height=flat.shape[0], width=flat.shape[1],
+    return ts.types[ros_bags.IMAGE](header=header, height=flat.shape[0], width=flat.shape[1],
                                 encoding=encoding, is_bigendian=0, step=row,
                                 data=flat.view(np.uint8).reshape(-1))
 
@@ -43,7 +43,7 @@ def _header(ts, ros1, stamp_ns, frame="camera_color_optical_frame"):
 
 
 def _info(ts, ros1, header):
-    cls = ts.types[bags.CAMERA_INFO]
+    cls = ts.types[ros_bags.CAMERA_INFO]
     roi = ts.types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0,
                                                         width=0, do_rectify=False)
     fields = dict(header=header, height=H, width=W, distortion_model="plumb_bob",
@@ -63,23 +63,23 @@ def write_bag(path, ros1, *, color_topic="/camera/color/image_raw",
     writer = Writer1(path) if ros1 else Writer2(path, version=8)
     ser = ts.serialize_ros1 if ros1 else ts.serialize_cdr
     with writer:
-        c = writer.add_connection(color_topic, bags.IMAGE, typestore=ts)
-        d = writer.add_connection(depth_topic, bags.IMAGE, typestore=ts)
-        e = (writer.add_connection(extra_depth_topic, bags.IMAGE, typestore=ts)
+        c = writer.add_connection(color_topic, ros_bags.IMAGE, typestore=ts)
+        d = writer.add_connection(depth_topic, ros_bags.IMAGE, typestore=ts)
+        e = (writer.add_connection(extra_depth_topic, ros_bags.IMAGE, typestore=ts)
              if extra_depth_topic else None)
-        i = writer.add_connection(info_topic, bags.CAMERA_INFO, typestore=ts)
+        i = writer.add_connection(info_topic, ros_bags.CAMERA_INFO, typestore=ts)
         for k, (rgb, depth_mm) in enumerate(frames(n)):
             t = 10**9 + k * 10**8
             color = rgb[..., ::-1] if color_enc == "bgr8" else rgb
             writer.write(c, t, ser(_image(ts, _header(ts, ros1, t), color, color_enc),
-                                   bags.IMAGE))
-            writer.write(i, t, ser(_info(ts, ros1, _header(ts, ros1, t)), bags.CAMERA_INFO))
+                                   ros_bags.IMAGE))
+            writer.write(i, t, ser(_info(ts, ros1, _header(ts, ros1, t)), ros_bags.CAMERA_INFO))
             if depth_enc == "32FC1":
                 depth = np.where(depth_mm > 0, depth_mm / 1000.0, np.nan).astype(np.float32)
             else:
                 depth = depth_mm
             td = t + 3 * 10**6
-            msg = ser(_image(ts, _header(ts, ros1, td), depth, depth_enc), bags.IMAGE)
+            msg = ser(_image(ts, _header(ts, ros1, td), depth, depth_enc), ros_bags.IMAGE)
             writer.write(d, td, msg)
             if e is not None:
                 writer.write(e, td, msg)
@@ -112,7 +112,7 @@ def test_roundtrip_one_completed_message_per_pair(tmp_path, ros1, encoding):
                     depth_enc="32FC1" if encoding == "16UC1" else "16UC1")
     dst = tmp_path / ("out.bag" if ros1 else "out")
     lines = []
-    summary = bags.complete_bag(Completer(), src, dst, out_encoding=encoding, batch_size=2,
+    summary = ros_bags.complete_bag(Completer(), src, dst, out_encoding=encoding, batch_size=2,
                                 log=lines.append)
     assert summary.pairs == 3 and summary.out_topic == "/camera/completed_depth/image_raw"
     assert lines[:3] == ["color topic: /camera/color/image_raw (realsense-ros name)",
@@ -122,18 +122,18 @@ def test_roundtrip_one_completed_message_per_pair(tmp_path, ros1, encoding):
     out = read_topic(dst, "/camera/completed_depth/image_raw")
     inputs = read_topic(src, "/camera/aligned_depth_to_color/image_raw")
     assert [t for t, _ in out] == [t for t, _ in inputs]
-    assert [bags.stamp_ns(m.header) for _, m in out] == [bags.stamp_ns(m.header)
+    assert [ros_bags.stamp_ns(m.header) for _, m in out] == [ros_bags.stamp_ns(m.header)
                                                          for _, m in inputs]
     assert all(m.header.frame_id == "camera_color_optical_frame" for _, m in out)
     for (_, msg), (_, depth_mm) in zip(out, frames()):
         assert msg.encoding == encoding
-        got, _ = bags.decode_depth(msg, "out")
+        got, _ = ros_bags.decode_depth(msg, "out")
         want = np.where(depth_mm > 0, depth_mm / 1000.0 + 0.01, 1.0)
         np.testing.assert_allclose(got, want, atol=6e-4 if encoding == "16UC1" else 1e-6)
     infos = read_topic(dst, "/camera/completed_depth/camera_info")
-    assert [bags.stamp_ns(m.header) for _, m in infos] == [bags.stamp_ns(m.header)
+    assert [ros_bags.stamp_ns(m.header) for _, m in infos] == [ros_bags.stamp_ns(m.header)
                                                            for _, m in out]
-    np.testing.assert_array_equal(bags.intrinsics_of(infos[0][1]), K)
+    np.testing.assert_array_equal(ros_bags.intrinsics_of(infos[0][1]), K)
     # without copy-through only the two new topics are in the output
     with AnyReader([dst], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
         assert {c.topic for c in reader.connections} == {
@@ -145,7 +145,7 @@ def test_copy_through_and_ros2_wrapper_names(tmp_path):
                     depth_topic="/camera/camera/aligned_depth_to_color/image_raw",
                     info_topic="/camera/camera/color/camera_info")
     dst = tmp_path / "out"
-    summary = bags.complete_bag(Completer(), src, dst, copy_input=True, log=lambda s: None)
+    summary = ros_bags.complete_bag(Completer(), src, dst, copy_input=True, log=lambda s: None)
     assert summary.out_topic == "/camera/camera/completed_depth/image_raw"
     raw_in = read_topic(src, "/camera/camera/color/image_raw")
     raw_out = read_topic(dst, "/camera/camera/color/image_raw")
@@ -156,34 +156,34 @@ def test_copy_through_and_ros2_wrapper_names(tmp_path):
 def test_topics_by_type_and_ambiguity(tmp_path):
     src = write_bag(tmp_path / "in", False, color_topic="/cam/rgb", depth_topic="/cam/depth",
                     info_topic="/cam/info")
-    reader = bags.open_reader(src)
+    reader = ros_bags.open_reader(src)
     try:
-        topics = bags.find_topics(reader, str(src))
+        topics = ros_bags.find_topics(reader, str(src))
     finally:
         reader.close()
     assert (topics.color, topics.depth, topics.info) == ("/cam/rgb", "/cam/depth", "/cam/info")
     assert topics.how["color"] == "the color Image topic (rgb8)"
     two = write_bag(tmp_path / "two", False, color_topic="/cam/rgb", depth_topic="/cam/depth",
                     info_topic="/cam/info", extra_depth_topic="/cam/depth_raw")
-    with pytest.raises(bags.BagError, match="several depth Image topics.*--depth_topic"):
-        bags.complete_bag(Completer(), two, tmp_path / "o2", log=lambda s: None)
+    with pytest.raises(ros_bags.BagError, match="several depth Image topics.*--depth_topic"):
+        ros_bags.complete_bag(Completer(), two, tmp_path / "o2", log=lambda s: None)
     assert not (tmp_path / "o2").exists()
-    summary = bags.complete_bag(Completer(), two, tmp_path / "o3", depth_topic="/cam/depth_raw",
+    summary = ros_bags.complete_bag(Completer(), two, tmp_path / "o3", depth_topic="/cam/depth_raw",
                                 log=lambda s: None)
     assert summary.pairs == 3
 
 
 def test_pairing_tolerance_and_bad_outputs(tmp_path):
-    assert bags.pair_by_stamp([0, 100, 200], [98, 5, 400], 10) == [(0, 1), (1, 0)]
-    assert bags.pair_by_stamp([0, 4], [2], 10) == [(0, 0)]  # each depth used once
+    assert ros_bags.pair_by_stamp([0, 100, 200], [98, 5, 400], 10) == [(0, 1), (1, 0)]
+    assert ros_bags.pair_by_stamp([0, 4], [2], 10) == [(0, 0)]  # each depth used once
     src = write_bag(tmp_path / "in", False)
-    with pytest.raises(bags.BagError, match="no colour and depth messages within 0.001 s"):
-        bags.complete_bag(Completer(), src, tmp_path / "o", tolerance_s=0.001,
+    with pytest.raises(ros_bags.BagError, match="no colour and depth messages within 0.001 s"):
+        ros_bags.complete_bag(Completer(), src, tmp_path / "o", tolerance_s=0.001,
                           log=lambda s: None)
-    with pytest.raises(bags.BagError, match="give the output as a folder name"):
-        bags.complete_bag(Completer(), src, tmp_path / "o.bag", log=lambda s: None)
-    with pytest.raises(bags.BagError, match="exists already"):
-        bags.complete_bag(Completer(), src, src, log=lambda s: None)
+    with pytest.raises(ros_bags.BagError, match="give the output as a folder name"):
+        ros_bags.complete_bag(Completer(), src, tmp_path / "o.bag", log=lambda s: None)
+    with pytest.raises(ros_bags.BagError, match="exists already"):
+        ros_bags.complete_bag(Completer(), src, src, log=lambda s: None)
     assert not (tmp_path / "o").exists()
 
 
@@ -193,13 +193,13 @@ def test_decoding_honours_step_and_endianness():
     depth = np.arange(6, dtype=">u2").reshape(2, 3)
     padded = np.zeros((2, 8), np.uint8)  # step 8 > 3 * 2 bytes
     padded[:, :6] = depth.view(np.uint8).reshape(2, 6)
-    msg = ts.types[bags.IMAGE](header=header, height=2, width=3, encoding="mono16",
+    msg = ts.types[ros_bags.IMAGE](header=header, height=2, width=3, encoding="mono16",
                                is_bigendian=1, step=8, data=padded.reshape(-1))
-    metres, _ = bags.decode_depth(msg, "m")
+    metres, _ = ros_bags.decode_depth(msg, "m")
     # units / 1000 in float32, bit for bit as the datasets and DepthCompleter convert
     np.testing.assert_array_equal(metres, np.arange(6, dtype=np.float32).reshape(2, 3) / 1000)
     bgra = np.arange(2 * 3 * 4, dtype=np.uint8).reshape(2, 3, 4)
     msg = _image(ts, header, bgra, "bgra8")
-    np.testing.assert_array_equal(bags.decode_color(msg, "c"), bgra[..., [2, 1, 0]])
-    with pytest.raises(bags.BagError, match="colour encoding 'yuv422'"):
-        bags.decode_color(_image(ts, header, bgra, "yuv422"), "c")
+    np.testing.assert_array_equal(ros_bags.decode_color(msg, "c"), bgra[..., [2, 1, 0]])
+    with pytest.raises(ros_bags.BagError, match="colour encoding 'yuv422'"):
+        ros_bags.decode_color(_image(ts, header, bgra, "yuv422"), "c")

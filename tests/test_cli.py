@@ -1,4 +1,4 @@
-"""The one error path of the command lines (tdcnet_jax.cli), and every command's use of it.
+"""The one error path of the command lines (tdcnet_jax.commands.cli), and every command's use of it.
 
 Truths used: the documented format (one ``error: `` line on stderr, exit status 2, traceback
 only with TDCNET_DEBUG=1), checked on hand-made failures and on each command run as a user would.
@@ -12,7 +12,7 @@ import sys
 
 import pytest
 
-from tdcnet_jax import cli
+from tdcnet_jax.commands import cli
 
 REPO_ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 

@@ -7,8 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from configs.default import get_config
-from tdcnet_jax import compiler_options, train_lib
 from tdcnet_jax.models.layers import conv2d
+from tdcnet_jax.runtime import compiler_options
+from tdcnet_jax.training import steps
 
 
 def library_fused_ops(fn, *args, options=None) -> set[str]:
@@ -79,13 +80,13 @@ def test_the_jitted_steps_compile_with_the_options(monkeypatch):
         seen.append(kwargs.get("compiler_options"))
         return real_jit(fn, **kwargs)
 
-    monkeypatch.setattr(train_lib.jax, "jit", recording_jit)
+    monkeypatch.setattr(steps.jax, "jit", recording_jit)
     cfg = get_config()
-    train_lib.make_train_step(cfg.loss)  # the memory-optimized scheduler by default
-    train_lib.make_train_step(cfg.loss, memory_optimized_schedule=False)
+    steps.make_train_step(cfg.loss)  # the memory-optimized scheduler by default
+    steps.make_train_step(cfg.loss, memory_optimized_schedule=False)
     # The eval forward, for a model no other test builds (its jitted function is cached).
     inference.make_forward_fn(create_model(decoder_features=40))
-    train_lib.make_train_step(cfg.loss, xla_options={})
+    steps.make_train_step(cfg.loss, xla_options={})
     plain = compiler_options.for_platform("cpu")
     smaller = compiler_options.for_platform("cpu", memory_optimized=True)
     assert smaller == {**plain, **compiler_options.CPU_MEMORY_SCHEDULER}
@@ -95,12 +96,12 @@ def test_the_jitted_steps_compile_with_the_options(monkeypatch):
 def test_train_schedule_follows_the_config():
     config = get_config()
     assert config.cpu_train_schedule == "auto"
-    assert train_lib.memory_optimized_schedule(config)  # "auto": the memory-optimized one
+    assert steps.memory_optimized_schedule(config)  # "auto": the memory-optimized one
     config.model.remat = "nothing_saveable"
-    assert train_lib.memory_optimized_schedule(config)
+    assert steps.memory_optimized_schedule(config)
     config.cpu_train_schedule = "default"
-    assert not train_lib.memory_optimized_schedule(config)
+    assert not steps.memory_optimized_schedule(config)
     config.model.remat = "none"
-    assert not train_lib.memory_optimized_schedule(config)
+    assert not steps.memory_optimized_schedule(config)
     config.cpu_train_schedule = "memory_optimized"
-    assert train_lib.memory_optimized_schedule(config)
+    assert steps.memory_optimized_schedule(config)

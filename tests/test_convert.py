@@ -9,7 +9,8 @@ import jax
 import numpy as np
 import pytest
 
-from tdcnet_jax import checkpointing, convert
+from tdcnet_jax import checkpoints
+from tdcnet_jax.checkpoints import convert
 
 CASE = "seed1_96x128_b2"
 
@@ -39,7 +40,7 @@ def test_official_torch_file_converts_through_the_cli_and_reproduces_the_output(
     out_dir = tmp_path / "converted"
     assert convert.main(["--torch", str(ckpt), "--out", str(out_dir)]) == 0
 
-    model, variables, config = checkpointing.load(out_dir)
+    model, variables, config = checkpoints.load(out_dir)
     assert config["data"] == {"image_size": [240, 320], "depth_min": 0.0, "depth_max": 10.0,
                               "depth_norm": 1.0}
     assert config["model"]["embed_dim"] == 24 and config["model"]["mffm_variant"] == "official"
@@ -121,12 +122,12 @@ def test_cli_refuses_a_state_dict_that_is_not_tdcnet(tmp_path, torch_module):
 
 
 def test_checkpoint_load_errors_name_the_path(tmp_path):
-    with pytest.raises(checkpointing.CheckpointError, match="does not exist"):
-        checkpointing.load(tmp_path / "nowhere")
+    with pytest.raises(checkpoints.CheckpointError, match="does not exist"):
+        checkpoints.load(tmp_path / "nowhere")
     (tmp_path / "empty").mkdir()
-    with pytest.raises(checkpointing.CheckpointError, match="is not a tdcnet_jax checkpoint"):
-        checkpointing.load(tmp_path / "empty")
+    with pytest.raises(checkpoints.CheckpointError, match="is not a tdcnet_jax checkpoint"):
+        checkpoints.load(tmp_path / "empty")
     torch_file = tmp_path / "checkpoint.tar"
     torch_file.write_bytes(b"x")
-    with pytest.raises(checkpointing.CheckpointError, match="must first be converted"):
-        checkpointing.load(torch_file)
+    with pytest.raises(checkpoints.CheckpointError, match="must first be converted"):
+        checkpoints.load(torch_file)

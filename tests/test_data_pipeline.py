@@ -219,7 +219,7 @@ def test_global_arrays_on_a_two_device_mesh(data_dir):
     run_python(f"""
         import numpy as np, jax
         from configs.default import get_config
-        from tdcnet_jax import sharding
+        from tdcnet_jax.runtime import sharding
         from tdcnet_jax.data import pipeline
         cfg = get_config().data
         cfg.update(dict(data_dir={data_dir!r}, store_resized=False, image_size=({H}, {W}),

@@ -24,16 +24,10 @@ from test_predict import random_variables
 from test_report import check_page
 
 from configs import default
-from tdcnet_jax import (
-    checkpointing,
-    convert,
-    evaluation,
-    evaluation_outputs,
-    metrics,
-    per_image,
-    visualize,
-)
+from tdcnet_jax import checkpoints, evaluation
+from tdcnet_jax.checkpoints import convert
 from tdcnet_jax.data import pipeline
+from tdcnet_jax.evaluation import metrics, per_image, set_outputs, visualize
 from tdcnet_jax.models import create_model, model_config_dict
 
 SPLIT = "synthetic_transparent:test"
@@ -84,7 +78,7 @@ def tiny_ckpt(env) -> pathlib.Path:
               "data": {"image_size": list(TINY_HW), "depth_min": 0.0, "depth_max": 10.0,
                        "depth_norm": 1.0, "eval": SPLIT},
               "eval_batch_size": 3}
-    return checkpointing.save_model(env["root"] / "tiny", random_variables(model, 1), config)
+    return checkpoints.save_model(env["root"] / "tiny", random_variables(model, 1), config)
 
 
 @pytest.fixture(scope="module")
@@ -102,7 +96,7 @@ def tiny_run(env, tiny_ckpt):
 def official_ckpt(env, ref_cases_dir) -> pathlib.Path:
     state_dict = dict(np.load(ref_cases_dir / "seed1_96x128_b2" / "state_dict.npz"))
     variables = convert.from_torch_state_dict(state_dict)
-    return checkpointing.save_model(env["root"] / "official", variables,
+    return checkpoints.save_model(env["root"] / "official", variables,
                                     convert.official_config())
 
 
@@ -148,7 +142,7 @@ def test_tiny_checkpoint_end_to_end(env, tiny_ckpt, tiny_run):
     # directly, the metrics of the four images at once.
     arrays = pipeline_arrays(local_data_config(env), SPLIT, TINY_HW)
     assert arrays["depth"].shape == (4, *TINY_HW)  # the pipeline honours data.image_size
-    model, variables, _ = checkpointing.load(tiny_ckpt)
+    model, variables, _ = checkpoints.load(tiny_ckpt)
     pred = jax.jit(lambda v, r, d: model.apply(v, r, d, train=False))(
         variables, arrays["rgb"], arrays["depth"])
     gt, mask = arrays["depth_gt"], arrays["mask"]
@@ -180,7 +174,7 @@ def test_tiny_checkpoint_end_to_end(env, tiny_ckpt, tiny_run):
     rmse = np.asarray(by_image["rmse"], np.float64)
     worst = sorted(range(4), key=lambda i: -rmse[i])[:2]
     folder = out / "pictures" / "synthetic_transparent_test"
-    stems = [evaluation_outputs.file_stem(i) for i in arrays["id"]]
+    stems = [set_outputs.file_stem(i) for i in arrays["id"]]
     want = [f"first_{k:03d}_{stems[k]}_rmse{rows['model_rmse'][k]:.4f}.png" for k in (0, 1)]
     want += [f"worst_{r:02d}_{stems[i]}_rmse{rows['model_rmse'][i]:.4f}.png"
              for r, i in enumerate(worst, start=1)]
@@ -262,18 +256,18 @@ def test_synthetic_settings_default_to_the_checkpoints(env, tiny_ckpt, tiny_run)
     # The tiny checkpoint's config has no data.synthetic: the defaults (300 scenes) are refused.
     with pytest.raises(evaluation.EvaluationError, match="generated with"):
         evaluation.evaluate_checkpoint(tiny_ckpt, data, out_dir=env["root"] / "refused")
-    config = checkpointing.load_config(tiny_ckpt)
+    config = checkpoints.load_config(tiny_ckpt)
     config["data"]["synthetic"] = {"num_scenes": 10, "seed": 0, "sensors": "D435,L515"}
-    _, variables, _ = checkpointing.load(tiny_ckpt)
-    path = checkpointing.save_model(env["root"] / "tiny_synthetic", variables, config)
+    _, variables, _ = checkpoints.load(tiny_ckpt)
+    path = checkpoints.save_model(env["root"] / "tiny_synthetic", variables, config)
     done = evaluation.evaluate_checkpoint(path, data, num_pictures=0, num_worst=0)
     assert set(done.results) == {SPLIT} and done.results[SPLIT]["model"]["rmse"] > 0
 
 
 def test_checkpoint_config_without_data_fields(env, tiny_ckpt):
-    bare = checkpointing.load_config(tiny_ckpt)
+    bare = checkpoints.load_config(tiny_ckpt)
     bare["data"] = {"eval": SPLIT}
-    model, variables, _ = checkpointing.load(tiny_ckpt)
-    path = checkpointing.save_model(env["root"] / "bare", variables, bare)
+    model, variables, _ = checkpoints.load(tiny_ckpt)
+    path = checkpoints.save_model(env["root"] / "bare", variables, bare)
     with pytest.raises(evaluation.EvaluationError, match="no data.image_size"):
         evaluation.evaluate_checkpoint(path, local_data_config(env))

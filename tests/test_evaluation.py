@@ -17,8 +17,10 @@ import numpy as np
 import pytest
 from conftest import REPO_ROOT, cv2_inpainted, run_python
 
-from tdcnet_jax import checkpointing, cli, evaluation, metrics, visualize
+from tdcnet_jax import checkpoints, evaluation
+from tdcnet_jax.commands import cli
 from tdcnet_jax.data import files, prepare, sources
+from tdcnet_jax.evaluation import metrics, set_outputs, visualize
 
 H, W = 30, 40
 N = 7
@@ -255,11 +257,11 @@ def test_format_table_prints_the_papers_columns_per_split():
     assert [float(v) for v in lines[3].split()[-6:]] == pytest.approx(
         [0.036, 0.051, 0.024, 276.75, 293.58, 299.52])
     assert blocks[1].splitlines()[0] == "cleargrasp:real_test"
-    # A results.json dict prints the same (its metadata fields are skipped).
+    # A results.json dict prints the same (its metadata is apart from the sets).
     as_json = evaluation.results_dict(fake_results(), checkpoint="/c", step=3)
     assert evaluation.format_table(as_json) == table
     with pytest.raises(ValueError, match="no test-set results"):
-        evaluation.format_table({"protocol": "official"})
+        evaluation.format_table({"meta": {"protocol": "official"}, "results": {}})
 
 
 def test_results_json_structure(tmp_path):
@@ -268,22 +270,31 @@ def test_results_json_structure(tmp_path):
                                     protocol="official", selected_by="val",
                                     image_size=(240, 320))
     content = json.loads(path.read_text())
-    assert content["checkpoint"] == str(tmp_path / "ckpt")
-    assert content["step"] == 1200 and content["protocol"] == "official"
-    assert content["selected_by"] == "val" and content["image_size"] == [240, 320]
+    assert set(content) == {"meta", "results"}
+    meta, sets = content["meta"], content["results"]
+    assert meta["checkpoint"] == str(tmp_path / "ckpt")
+    assert meta["step"] == 1200 and meta["protocol"] == "official"
+    assert meta["selected_by"] == "val" and meta["image_size"] == [240, 320]
+    assert set(sets) == {"transcg:test", "cleargrasp:real_test"}
     for split in ("transcg:test", "cleargrasp:real_test"):
         for method in evaluation.METHODS:
-            assert set(content[split][method]) == set(metrics.METRIC_NAMES)
-    assert content["transcg:test"]["model"]["rmse"] == 0.012
-    assert content["transcg:test"]["num_images"] == 5
+            assert set(sets[split][method]) == set(metrics.METRIC_NAMES)
+    assert sets["transcg:test"]["model"]["rmse"] == 0.012
+    assert sets["transcg:test"]["num_images"] == 5
+    assert evaluation.read_results(path) == content
     # The metadata may also come as one dict (the trainer's call).
     again = json.loads(evaluation.write_results(
         tmp_path / "r2.json", fake_results(), {"checkpoint": "/c", "step": 5,
                                                "selected_by": "test set transcg:test"}).read_text())
-    assert again["step"] == 5 and again["selected_by"] == "test set transcg:test"
-    assert again["protocol"] == "official" and again["transcg:test"] == content["transcg:test"]
-    with pytest.raises(ValueError, match="clashes with a metadata field"):
-        evaluation.results_dict({"step": fake_results()["transcg:test"]})
+    assert again["meta"]["step"] == 5 and again["meta"]["selected_by"] == "test set transcg:test"
+    assert again["meta"]["protocol"] == "official"
+    assert again["results"]["transcg:test"] == sets["transcg:test"]
+    # A test set may be named like a metadata field: the two never share a level.
+    named = evaluation.results_dict({"step": fake_results()["transcg:test"]}, step=7)
+    assert named["meta"]["step"] == 7 and named["results"]["step"]["num_images"] == 5
+    (tmp_path / "old.json").write_text(json.dumps({"step": 1, "transcg:test": {}}))
+    with pytest.raises(ValueError, match="not a results.json of this project"):
+        evaluation.read_results(tmp_path / "old.json")
 
 
 def test_parse_eval_specs():
@@ -301,11 +312,11 @@ def test_eval_data_config_takes_the_model_fields_from_the_checkpoint():
                                       "data_dir": "/somewhere", "num_workers": 2})
     data.lock()
     ckpt = {"data": {"image_size": [48, 64], "depth_min": 0.1, "depth_max": 2, "eval": "x:y"}}
-    out = checkpointing.eval_data_config(data, ckpt)
+    out = checkpoints.eval_data_config(data, ckpt)
     assert out.image_size == (48, 64) and out.depth_min == 0.1 and out.depth_max == 2.0
     assert out.depth_norm == 1.0 and out.data_dir == "/somewhere" and out.num_workers == 2
-    with pytest.raises(checkpointing.CheckpointError, match="no data.depth_min, data.depth_max"):
-        checkpointing.eval_data_config(data, {"data": {"image_size": [48, 64]}}, "ckpt")
+    with pytest.raises(checkpoints.CheckpointError, match="no data.depth_min, data.depth_max"):
+        checkpoints.eval_data_config(data, {"data": {"image_size": [48, 64]}}, "ckpt")
 
 
 def test_real_dataset_not_prepared_names_where_to_download(tmp_path):
@@ -358,22 +369,26 @@ def test_error_map_pictures(tmp_path):
         gt = jnp.asarray(batch["depth_gt"])
         return jnp.where(right, 1.5 * gt, gt)
 
-    writer = evaluation.ErrorMapWriter(tmp_path / "pics", 3)
-    evaluation.evaluate(predict, batches(data, 2, with_ids=True), on_batch=writer)
-    names = sorted(p.name for p in (tmp_path / "pics").iterdir())
-    assert names == ["000_toy_test_0.png", "001_toy_test_1.png", "002_toy_test_2.png"]
-    assert writer.done and writer.depth_range == visualize.depth_range(data["depth_gt"][:2])
+    outputs = set_outputs.SetOutputs("toy:test", None, num_first=3, num_worst=0,
+                                     picture_dir=tmp_path / "pics")
+    evaluation.evaluate(predict, batches(data, 2, with_ids=True), record=outputs)
+    folder = tmp_path / "pics" / "toy_test"
+    names = sorted(p.name for p in folder.iterdir())
+    assert [n.rsplit("_rmse", 1)[0] for n in names] == [
+        "first_000_toy_test_0", "first_001_toy_test_1", "first_002_toy_test_2"]
+    # The depth range is fixed once, from the first pictured batch's ground truth.
+    assert outputs.depth_range == visualize.depth_range(data["depth_gt"][:2])
     panel_w, gap = W, 4
     for k, name in enumerate(names):
-        picture = cv2.imread(str(tmp_path / "pics" / name))[..., ::-1]
+        picture = cv2.imread(str(folder / name))[..., ::-1]
         assert picture.shape == (visualize.TITLE_HEIGHT + H, 5 * panel_w + 4 * gap, 3)
         body = picture[visualize.TITLE_HEIGHT:]
         panels = [body[:, i * (panel_w + gap):i * (panel_w + gap) + panel_w] for i in range(5)]
         rgb_u8 = np.round(data["rgb"][k] * 255).astype(np.uint8)
         np.testing.assert_array_equal(panels[0], rgb_u8)
-        # Depth panels share the writer's fixed range.
+        # Depth panels share the set's fixed range.
         np.testing.assert_array_equal(panels[3], visualize.colorize_depth(
-            data["depth_gt"][k], *writer.depth_range))
+            data["depth_gt"][k], *outputs.depth_range))
         on = data["mask"][k] & (data["depth_gt"][k] >= 0.01)
         jet = cv2.applyColorMap(np.array([[0, 255]], np.uint8), cv2.COLORMAP_JET)[0, :, ::-1]
         err = panels[4]
@@ -391,7 +406,8 @@ def test_global_arrays_on_two_devices_match_host_numpy():
     proc = run_python("""
         import numpy as np, jax, jax.numpy as jnp
         from test_evaluation import make_data, batches, predict_fn
-        from tdcnet_jax import evaluation, inference, sharding
+        from tdcnet_jax import evaluation, inference
+        from tdcnet_jax.runtime import sharding
         from tdcnet_jax.models import TDCNet, create_model
         from test_predict import random_variables
         assert jax.device_count() == 2
@@ -426,20 +442,3 @@ def test_checkpoint_helpers(tmp_path):
     ckpt = tmp_path / "run" / "checkpoints" / "1200"
     assert evaluation.default_out_dir(ckpt) == tmp_path / "run" / "eval" / "step_1200"
     assert evaluation.default_out_dir(tmp_path / "conv") == tmp_path / "conv_eval"
-
-
-def test_save_error_maps_reads_only_the_batches_it_needs(tmp_path):
-    data = make_data(6, seed=5)
-    read = []
-
-    def loader():
-        for i, item in enumerate(batches(data, 2, with_ids=True)):
-            read.append(i)
-            yield item
-
-    paths = evaluation.save_error_maps(predict_fn, loader(), tmp_path / "maps", num=3)
-    assert [p.name for p in paths] == ["000_toy_test_0.png", "001_toy_test_1.png",
-                                       "002_toy_test_2.png"]
-    assert read == [0, 1]  # 3 pictures from batches of 2: the third batch is never read
-    first = cv2.imread(str(paths[0]))[visualize.TITLE_HEIGHT:, :W, ::-1]
-    np.testing.assert_array_equal(first, np.round(data["rgb"][0] * 255).astype(np.uint8))

@@ -1,4 +1,4 @@
-"""The ONNX export (``tdcnet_jax.export``) run by OpenVINO (``tdcnet_jax.openvino_runtime``)
+"""The ONNX export (``tdcnet_jax.export``) run by OpenVINO (``tdcnet_jax.export.openvino_runtime``)
 against the JAX model: tiny variants of every building block, the CLI round trip, the predict
 CLI's ``--backend openvino`` in each of its modes, and the full official-size model on the parity
 fixture.
@@ -30,12 +30,12 @@ except ImportError:
     pytest.skip("the export tests need onnx and openvino (pip install '.[export,openvino]')",
                 allow_module_level=True)
 
-from tdcnet_jax import checkpointing  # noqa: E402
+from tdcnet_jax import checkpoints  # noqa: E402
+from tdcnet_jax.commands.export import main as export_main  # noqa: E402
+from tdcnet_jax.commands.predict import main as predict_main  # noqa: E402
 from tdcnet_jax.export import tdcnet_to_onnx  # noqa: E402
-from tdcnet_jax.export.__main__ import main as export_main  # noqa: E402
-from tdcnet_jax.openvino_runtime import OpenVINOModel  # noqa: E402
+from tdcnet_jax.export.openvino_runtime import OpenVINOModel  # noqa: E402
 from tdcnet_jax.predict import DepthCompleter  # noqa: E402
-from tdcnet_jax.predict.cli import main as predict_main  # noqa: E402
 
 TINY = dict(embed_dim=8, depths=(2, 2, 1, 1), num_heads=(1, 2, 1, 1), window_size=4,
             decoder_features=16, stem_features=8)
@@ -121,7 +121,7 @@ def tiny_ckpt(tmp_path_factory):
     config = {"model": model_config_dict(model),
               "data": {"image_size": [64, 80], "depth_min": 0.1, "depth_max": 4.0,
                        "depth_norm": 2.0}}
-    ckpt = checkpointing.save_model(tmp_path_factory.mktemp("tiny") / "ckpt", variables, config)
+    ckpt = checkpoints.save_model(tmp_path_factory.mktemp("tiny") / "ckpt", variables, config)
     return model, variables, config, ckpt
 
 
@@ -255,7 +255,7 @@ def test_export_refuses_what_it_cannot_mirror():
 
 
 def test_full_model_on_the_parity_fixture(ref_cases_dir, tmp_path):
-    from tdcnet_jax.convert import from_torch_state_dict
+    from tdcnet_jax.checkpoints.convert import from_torch_state_dict
 
     root = ref_cases_dir / "seed1_96x128_b2"
     variables = from_torch_state_dict(dict(np.load(root / "state_dict.npz")))

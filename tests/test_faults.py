@@ -22,7 +22,9 @@ from conftest import xla_flags
 from flax import struct
 from test_data_builders import H, W, _mask, _rgb, write_transcg
 
-from tdcnet_jax import checkpointing, config_validation, convert
+from tdcnet_jax import checkpoints
+from tdcnet_jax.checkpoints import convert
+from tdcnet_jax.configs import validation
 from tdcnet_jax.data import files, layouts, prepare
 from tdcnet_jax.data.cleargrasp import ClearGrasp
 
@@ -37,7 +39,7 @@ def damage(step_dir: pathlib.Path, kind: str) -> None:
         data_file = max((step_dir / "model").rglob("d/*"), key=lambda p: p.stat().st_size)
         data_file.write_bytes(data_file.read_bytes()[: data_file.stat().st_size // 2])
     elif kind == "item_folder_deleted":
-        shutil.rmtree(step_dir / checkpointing.TRAIN_ITEM)
+        shutil.rmtree(step_dir / checkpoints.TRAIN_ITEM)
     elif kind == "step_folder_emptied":
         for p in step_dir.iterdir():
             shutil.rmtree(p) if p.is_dir() else p.unlink()
@@ -52,7 +54,7 @@ def damage(step_dir: pathlib.Path, kind: str) -> None:
 
 
 @struct.dataclass
-class _State:  # the fields TrainCheckpointManager saves of a train_lib.TrainState
+class _State:  # the fields TrainCheckpointManager saves of a steps.TrainState
     params: dict
     batch_stats: dict
     opt_state: dict
@@ -74,7 +76,7 @@ def _state(seed: int) -> _State:
 
 def _save_steps(directory: pathlib.Path) -> dict[int, _State]:
     states = {2: _state(2), 4: _state(4)}
-    with checkpointing.TrainCheckpointManager(directory) as ckpt:
+    with checkpoints.TrainCheckpointManager(directory) as ckpt:
         for step, state in states.items():
             ckpt.save(step, state, {"model": {}}, {"next_batch": step}, {"epochs_done": step})
     return states
@@ -92,7 +94,7 @@ def test_damaged_newest_step_is_set_aside_and_the_previous_one_restored(tmp_path
     states = _save_steps(directory)
     damage(directory / "4", kind)
     capsys.readouterr()
-    with checkpointing.TrainCheckpointManager(directory) as ckpt:
+    with checkpoints.TrainCheckpointManager(directory) as ckpt:
         lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
         assert ckpt.latest_step() == 2 and ckpt.all_steps() == [2]
         restored, data_state, host = ckpt.restore(2, _state(99))
@@ -111,13 +113,13 @@ def test_damaged_newest_step_is_set_aside_and_the_previous_one_restored(tmp_path
 
 def test_resume_with_another_model_names_the_fields_that_differ(tmp_path):
     directory = tmp_path / "checkpoints"
-    with checkpointing.TrainCheckpointManager(directory) as ckpt:
+    with checkpoints.TrainCheckpointManager(directory) as ckpt:
         ckpt.save(2, _state(2), {"model": {"embed_dim": 8, "branches": {"swin": {"depths": [1]}}}},
                   {}, {})
     wider = _state(3).replace(params={"conv": {"kernel": jnp.zeros((3, 3, 4, 16)),
                                                "bias": jnp.zeros((16,))}})
-    with checkpointing.TrainCheckpointManager(directory) as ckpt:
-        with pytest.raises(checkpointing.CheckpointError) as e:
+    with checkpoints.TrainCheckpointManager(directory) as ckpt:
+        with pytest.raises(checkpoints.CheckpointError) as e:
             ckpt.restore(2, wider, {"model": {"embed_dim": 16,
                                               "branches": {"swin": {"depths": [1]}}}})
     assert str(directory / "2") in str(e.value)
@@ -131,19 +133,19 @@ def test_a_save_cut_off_before_its_rename_is_invisible(tmp_path, monkeypatch):
     directory = tmp_path / "checkpoints"
     assert atomicity_defaults.get_default_temporary_path_class(directory) is \
         atomicity.AtomicRenameTemporaryPath
-    with checkpointing.TrainCheckpointManager(directory) as ckpt:
+    with checkpoints.TrainCheckpointManager(directory) as ckpt:
         ckpt.save(2, _state(2), {"model": {}}, {}, {})
 
     async def killed(self):  # every item written, the final rename never happens
         raise KeyboardInterrupt("killed during the save")
 
     monkeypatch.setattr(atomicity.AtomicRenameTemporaryPath, "finalize", killed)
-    ckpt = checkpointing.TrainCheckpointManager(directory)
+    ckpt = checkpoints.TrainCheckpointManager(directory)
     with pytest.raises(BaseException, match="killed during the save"):
         ckpt.save(4, _state(4), {"model": {}}, {}, {})
     monkeypatch.undo()
     assert any(".orbax-checkpoint-tmp" in p.name for p in directory.iterdir())
-    with checkpointing.TrainCheckpointManager(directory) as again:
+    with checkpoints.TrainCheckpointManager(directory) as again:
         assert again.all_steps() == [2] and again.set_aside == []
         restored, _, _ = again.restore(2, _state(0))
         again.save(4, _state(4), {"model": {}}, {}, {})  # orbax's cleanup is done by then
@@ -157,23 +159,23 @@ def test_resolve_skips_a_damaged_newest_step_and_refuses_a_damaged_single_checkp
     _save_steps(directory)
     damage(directory / "4", "metadata_cut_short")
     capsys.readouterr()
-    assert checkpointing.resolve(tmp_path / "run") == directory / "2"
+    assert checkpoints.resolve(tmp_path / "run") == directory / "2"
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(directory / "4") in err[0] and "using step 2" in err[0]
-    with pytest.raises(checkpointing.CheckpointError, match=r"step folder .*4 is damaged"):
-        checkpointing.resolve(tmp_path / "run", step=4)
+    with pytest.raises(checkpoints.CheckpointError, match=r"step folder .*4 is damaged"):
+        checkpoints.resolve(tmp_path / "run", step=4)
 
     single = tmp_path / "single"
     shutil.copytree(directory / "2", single)
     damage(single, "weights_cut_short")
-    with pytest.raises(checkpointing.CheckpointError) as e:
-        checkpointing.resolve(single)
+    with pytest.raises(checkpoints.CheckpointError) as e:
+        checkpoints.resolve(single)
     assert str(single) in str(e.value) and "is cut short" in str(e.value)
     assert "\n" not in str(e.value)
 
 
 def test_abandoned_read_callbacks_stay_off_stderr(capsys):
-    checkpointing.quiet_abandoned_reads()
+    checkpoints.quiet_abandoned_reads()
     loop = asyncio.new_event_loop()
     loop.close()
     try:
@@ -318,14 +320,14 @@ def test_config_values_out_of_range_are_named(field, value, expected):
     from tdcnet_jax.configs import synthetic
 
     config = synthetic.get_config()
-    config_validation.validate(config)  # the shipped config passes
+    validation.validate(config)  # the shipped config passes
     *parents, leaf = field.split(".")
     node = config
     for name in parents:
         node = node[name]
     node[leaf] = value
-    with pytest.raises(config_validation.ConfigError) as e:
-        config_validation.validate(config)
+    with pytest.raises(validation.ConfigError) as e:
+        validation.validate(config)
     assert str(e.value).startswith(expected), str(e.value)
 
 
@@ -368,11 +370,11 @@ def test_train_resumes_past_a_damaged_step_to_the_same_parameters(train_env, tmp
     workdir = tmp_path / "run"
     first = _train(train_env, workdir, "--max_steps=4", "--config.data.num_workers=1")
     _clean_exit(first)
-    _, undamaged, _ = checkpointing.load(workdir, 4)
+    _, undamaged, _ = checkpoints.load(workdir, 4)
     damage(workdir / "checkpoints" / "4", "weights_cut_short")
 
     # evaluate.py and predict load through resolve: the newest good step, said on stderr.
-    directory = checkpointing.resolve(workdir)
+    directory = checkpoints.resolve(workdir)
     assert directory == workdir / "checkpoints" / "2"
 
     # (The batches do not depend on the number of workers.)
@@ -382,7 +384,7 @@ def test_train_resumes_past_a_damaged_step_to_the_same_parameters(train_env, tmp
     assert len(warning) == 1 and "set aside as 4.damaged" in warning[0], again.stderr[-2000:]
     assert "resumed from step 2" in again.stdout
     assert (workdir / "checkpoints" / "4.damaged").is_dir()
-    _, redone, _ = checkpointing.load(workdir, 4)
+    _, redone, _ = checkpoints.load(workdir, 4)
     a, b = _flat(undamaged), _flat(redone)
     assert a.keys() == b.keys()
     for key in a:
@@ -473,7 +475,7 @@ def test_train_refuses_a_workdir_that_is_a_file(train_env, tmp_path):
 
 def _fake_checkpoint(tmp_path) -> pathlib.Path:
     directory = tmp_path / "run" / "checkpoints"
-    with checkpointing.TrainCheckpointManager(directory) as ckpt:
+    with checkpoints.TrainCheckpointManager(directory) as ckpt:
         ckpt.save(2, _state(2), {"model": {"no_such_attribute": 1}, "data": DATA_CONFIG}, {}, {})
     return directory / "2"
 
@@ -495,7 +497,7 @@ def test_evaluate_checks_its_output_before_loading_the_model(tmp_path):
                                            out_dir=out)
     assert (occupied / "results.json").read_text() == "{}"
     # With force the check passes and the work goes on (to this fake model, which is refused).
-    with pytest.raises(checkpointing.CheckpointError, match="does not build a TDCNet"):
+    with pytest.raises(checkpoints.CheckpointError, match="does not build a TDCNet"):
         evaluation.evaluate_checkpoint(checkpoint, None, splits="synthetic_transparent:test",
                                        out_dir=occupied, force=True)
 

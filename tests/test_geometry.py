@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tdcnet_jax import geometry
+from tdcnet_jax.objective import geometry
 
 
 def _k(fx, fy, cx, cy):

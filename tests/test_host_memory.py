@@ -20,7 +20,7 @@ pytestmark = pytest.mark.skipif(
 # scratch size in 4 KiB pages and what retain_freed_memory() returned.
 PROBE = textwrap.dedent("""
     import json, resource
-    from tdcnet_jax import host_memory
+    from tdcnet_jax.runtime import host_memory
     applied = host_memory.retain_freed_memory()
     import jax, jax.numpy as jnp
     x = jnp.linspace(0.0, 1.0, 32 * 2**20)
@@ -63,7 +63,7 @@ def test_changes_nothing_once_the_cpu_client_exists():
     code = textwrap.dedent("""
         import jax
         jax.devices()
-        from tdcnet_jax import host_memory
+        from tdcnet_jax.runtime import host_memory
         print(host_memory.retain_freed_memory(), jax.config.read("jax_cpu_enable_async_dispatch"))
     """)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
@@ -77,7 +77,7 @@ def test_freed_heap_goes_back_to_the_system_after_each_compile():
     # compile shorter than the threshold (the threshold is lowered here to cover a small one).
     code = textwrap.dedent("""
         import ctypes, json
-        from tdcnet_jax import host_memory
+        from tdcnet_jax.runtime import host_memory
         host_memory.retain_freed_memory()
         host_memory.TRIM_MIN_COMPILE_SECS = 1e9
         import jax, jax.numpy as jnp
@@ -117,7 +117,7 @@ def test_freed_heap_goes_back_to_the_system_after_each_compile():
 # size in pages.
 NUMPY_PROBE = textwrap.dedent("""
     import json, resource
-    from tdcnet_jax import host_memory
+    from tdcnet_jax.runtime import host_memory
     host_memory.retain_freed_memory()
     import jax, jax.numpy as jnp, numpy as np
     x = np.linspace(0.0, 1.0, 32 * 2**20, dtype=np.float32)

@@ -6,7 +6,7 @@ import ml_collections
 import numpy as np
 import pytest
 
-from tdcnet_jax import losses
+from tdcnet_jax.objective import losses
 
 
 def _k(fx, fy, cx, cy):

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tdcnet_jax import metrics
+from tdcnet_jax.evaluation import metrics
 
 OFFICIAL_NAMES = {
     "mse": "MaskedMSE", "rmse": "MaskedRMSE", "rel": "MaskedREL", "mae": "MaskedMAE",

@@ -11,8 +11,8 @@ from flax import traverse_util
 from test_train_lib import TINY, make_batch
 
 from configs.default import get_config
-from tdcnet_jax import schedules, train_lib
 from tdcnet_jax.models import create_model
+from tdcnet_jax.training import schedules, steps
 
 
 def _float_dtypes(tree) -> set[str]:
@@ -26,9 +26,9 @@ def test_bf16_policy_keeps_params_statistics_and_optimizer_in_float32():
     assert model.dtype == jnp.bfloat16
     tx, lr_fn = schedules.create_optimizer(config.optim, steps_per_epoch=10)
     batch = {k: jnp.asarray(v) for k, v in make_batch(seed=1, b=2).items()}
-    state = jax.eval_shape(lambda: train_lib.create_train_state(
+    state = jax.eval_shape(lambda: steps.create_train_state(
         model, tx, jax.random.PRNGKey(0), (32, 32), lr_fn=lr_fn))
-    step = train_lib.make_train_step(config.loss)
+    step = steps.make_train_step(config.loss)
     beta = np.float32(0.1)
     lowered = step.jitted.lower(state, batch, beta)
     new_state, out = lowered.out_info
@@ -49,22 +49,22 @@ def test_state_in_bf16_is_refused():
                                jnp.zeros((1, 32, 32)))
     variables = jax.tree.map(lambda x: jnp.zeros(x.shape, jnp.float32), variables)
     tx, _ = schedules.create_optimizer(get_config().optim, steps_per_epoch=10)
-    train_lib.train_state_from_variables(model, tx, variables, jax.random.PRNGKey(0))
+    steps.train_state_from_variables(model, tx, variables, jax.random.PRNGKey(0))
     stats = traverse_util.flatten_dict(variables["batch_stats"])
     first = next(iter(stats))
     stats[first] = stats[first].astype(jnp.bfloat16)
     variables["batch_stats"] = traverse_util.unflatten_dict(stats)
     with pytest.raises(ValueError, match=r"is bfloat16; parameters and BatchNorm statistics "
                                          r"must be float32"):
-        train_lib.train_state_from_variables(model, tx, variables, jax.random.PRNGKey(0))
+        steps.train_state_from_variables(model, tx, variables, jax.random.PRNGKey(0))
 
 
 @pytest.mark.default_xla
 def test_bf16_train_step_loss_and_gradients_close_to_float32_fixture(ref_cases_dir):
-    """The fixture's loss (masked L2, the depth term of ``train_lib.loss_fn`` with beta 0) and
+    """The fixture's loss (masked L2, the depth term of ``steps.loss_fn`` with beta 0) and
     its float32 gradients, made by the official code; our float32 model matches them to 1e-4
     (test_model_parity)."""
-    from tdcnet_jax.convert import _to_flax_layout, from_torch_state_dict, torch_name
+    from tdcnet_jax.checkpoints.convert import _to_flax_layout, from_torch_state_dict, torch_name
 
     root = ref_cases_dir / "seed1_96x128_b2"
     variables = from_torch_state_dict(dict(np.load(root / "state_dict.npz")))
@@ -77,7 +77,7 @@ def test_bf16_train_step_loss_and_gradients_close_to_float32_fixture(ref_cases_d
     model = create_model(drop_path_rate=0.0, dtype="bfloat16")
 
     def loss(params):
-        return train_lib.loss_fn(params, variables["batch_stats"], batch, 0.0,
+        return steps.loss_fn(params, variables["batch_stats"], batch, 0.0,
                                  jax.random.PRNGKey(0), apply_fn=model.apply,
                                  loss_config=get_config().loss)
 

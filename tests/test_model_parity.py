@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 from flax import traverse_util
 
-from tdcnet_jax import compiler_options
-from tdcnet_jax.convert import _to_flax_layout, from_torch_state_dict, torch_name
+from tdcnet_jax.checkpoints.convert import _to_flax_layout, from_torch_state_dict, torch_name
 from tdcnet_jax.models import MFFM, Decoder, TDCNet, UpSampleBlock, create_model
 from tdcnet_jax.models.swin import PatchEmbed, PatchMerging, SwinBlock
+from tdcnet_jax.runtime import compiler_options
 
 CASE = "seed1_96x128_b2"
 
@@ -165,7 +165,7 @@ def _fro(ours, ref) -> float:
 @pytest.mark.default_xla
 def test_train_mode_output_gradients_and_batch_stats(case):
     ref = np.load(case["root"] / "train_step.npz")
-    # With the library fusions train_lib.make_train_step compiles with (its memory-optimized
+    # With the library fusions steps.make_train_step compiles with (its memory-optimized
     # scheduler gave the same gradients). XLA's defaults, which give both convolutions and
     # reductions to YNNPACK, computed decoder.up4._net.3.weight 1.0e-2 away from float64 on a Zen
     # 3 VM, jaxlib 0.10.2; these options, 1.7e-6 at most on the 24 strict tensors.

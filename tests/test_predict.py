@@ -18,12 +18,13 @@ import numpy as np
 import pytest
 from flax import traverse_util
 
-from tdcnet_jax import checkpointing, visualize
+from tdcnet_jax import checkpoints
+from tdcnet_jax.commands.predict import main
 from tdcnet_jax.data.synthetic import scenes as synthetic_scenes
 from tdcnet_jax.data.synthetic import sensor as synthetic_sensor
+from tdcnet_jax.evaluation import visualize
 from tdcnet_jax.models import abstract_variables, create_model, model_config_dict
 from tdcnet_jax.predict import DepthCompleter
-from tdcnet_jax.predict.cli import main
 from tdcnet_jax.predict.frames import InputError
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -58,7 +59,7 @@ def save_tiny_checkpoint(folder: pathlib.Path) -> pathlib.Path:
     config = {"model": model_config_dict(model),
               "data": {"image_size": list(MODEL_HW), "depth_min": 0.0, "depth_max": DEPTH_MAX,
                        "depth_norm": 1.0}}
-    return checkpointing.save_model(folder / "ckpt", random_variables(model), config)
+    return checkpoints.save_model(folder / "ckpt", random_variables(model), config)
 
 
 @pytest.fixture(scope="module")
@@ -503,7 +504,7 @@ def test_importing_predict_loads_no_data_or_logging_stack():
     # logging: importing the API must not pay for them.
     heavy = ("tensorflow_datasets", "grain", "tensorboardX", "h5py")
     out = subprocess.run(
-        [sys.executable, "-c", "import sys, tdcnet_jax.predict, tdcnet_jax.predict.cli; "
+        [sys.executable, "-c", "import sys, tdcnet_jax.predict, tdcnet_jax.commands.predict; "
          f"print([m for m in {heavy!r} if m in sys.modules])"],
         env=dict(os.environ, JAX_PLATFORMS="cpu",
                  PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")),

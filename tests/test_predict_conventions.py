@@ -23,9 +23,9 @@ from test_bags import frames as bag_frames
 from test_bags import read_topic, write_bag
 from test_predict import K_NATIVE, save_tiny_checkpoint
 
+from tdcnet_jax.commands.predict import main
 from tdcnet_jax.data import camera, layouts
 from tdcnet_jax.predict import DepthCompleter
-from tdcnet_jax.predict.cli import main
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 

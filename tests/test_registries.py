@@ -13,10 +13,11 @@ import pytest
 from conftest import random_variables
 
 from configs.default import get_config
-from tdcnet_jax import checkpointing, data, trainer
+from tdcnet_jax import checkpoints, data
 from tdcnet_jax.data import transcg
 from tdcnet_jax.data.synthetic.scenes import GeneratorConfig, generate_raw
 from tdcnet_jax.models import BRANCHES, abstract_variables, create_model, register_branch
+from tdcnet_jax.training import trainer
 
 DATASET = "registry_test_scenes"
 BRANCH = "registry_test_convs"
@@ -76,7 +77,7 @@ def test_a_dataset_and_a_branch_registered_from_outside_train_a_step(registered,
     assert summary["step"] == 1
     steps = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").open()]
     assert np.isfinite(steps[0]["train/loss"]) and steps[0]["train/grad_norm"] > 0
-    model, variables, _ = checkpointing.load(tmp_path / "run")
+    model, variables, _ = checkpoints.load(tmp_path / "run")
     assert model.backbone_b == BRANCH and model.branch_options(BRANCH) == {"kernel": 1}
     assert variables["params"]["convs"]["conv0"]["kernel"].shape == (1, 1, 4, 8)
 
@@ -92,9 +93,9 @@ def test_an_old_checkpoint_with_flat_branch_fields_loads(tmp_path):
         "cnn": {"blocks_per_stage": (1, 1, 1, 1), "stem_features": 8},
         "swin": {"depths": (1, 1, 1, 1), "num_heads": (1, 1, 1, 1), "window_size": 4}})
     variables = random_variables(abstract_variables(grouped), seed=0)
-    path = checkpointing.save_model(tmp_path / "old", variables, {
+    path = checkpoints.save_model(tmp_path / "old", variables, {
         "model": old_model, "data": {"image_size": [32, 32], "depth_min": 0.0, "depth_max": 2.0}})
-    model, loaded, _ = checkpointing.load(path)
+    model, loaded, _ = checkpoints.load(path)
     assert model == grouped
     for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(variables)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

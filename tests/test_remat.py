@@ -13,15 +13,15 @@ from flax import traverse_util
 from test_train_lib import make_batch
 
 from configs.default import get_config
-from tdcnet_jax import train_lib
 from tdcnet_jax.models import create_model
+from tdcnet_jax.training import steps
 
 TINY = dict(TINY_MODEL, stem_features=8, resnet_blocks=(1, 1, 1, 1), drop_path_rate=0.3)
 
 
 def _loss_and_grads(model, variables, batch):
     def loss(params):
-        return train_lib.loss_fn(params, variables["batch_stats"], batch, 0.1,
+        return steps.loss_fn(params, variables["batch_stats"], batch, 0.1,
                                  jax.random.PRNGKey(3), apply_fn=model.apply,
                                  loss_config=get_config().loss)
 
@@ -62,17 +62,18 @@ def test_remat_option_is_checked_and_configurable():
 
 
 def _train_step_temp_bytes(remat: str, memory_optimized: bool) -> int:
-    from tdcnet_jax import compiler_options, schedules
+    from tdcnet_jax.runtime import compiler_options
+    from tdcnet_jax.training import schedules
 
     config = get_config()
     model = create_model(**TINY, remat=remat)
     tx, lr_fn = schedules.create_optimizer(config.optim, steps_per_epoch=10)
-    state = jax.eval_shape(lambda: train_lib.create_train_state(
+    state = jax.eval_shape(lambda: steps.create_train_state(
         model, tx, jax.random.PRNGKey(0), (64, 64), lr_fn=lr_fn))
     batch = {k: jax.ShapeDtypeStruct(v.shape, v.dtype)
              for k, v in make_batch(seed=5, b=4, h=64, w=64).items()}
     options = compiler_options.for_platform("cpu", memory_optimized=memory_optimized)
-    step = train_lib.make_train_step(config.loss, xla_options=options)
+    step = steps.make_train_step(config.loss, xla_options=options)
     compiled = step.jitted.lower(state, batch, np.float32(0.1)).compile()
     return compiled.memory_analysis().temp_size_in_bytes
 

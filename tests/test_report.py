@@ -22,7 +22,8 @@ import numpy as np
 import pytest
 from conftest import _missing
 
-from tdcnet_jax import per_image, progress, report, visualize
+from tdcnet_jax.evaluation import per_image, report, visualize
+from tdcnet_jax.runtime import progress
 
 METHODS = ("model", "raw_depth", "inpainted_raw_depth")
 METRICS = ("mse", "rmse", "rel", "mae", "delta_1.05", "delta_1.10", "delta_1.25")
@@ -249,7 +250,7 @@ def test_progress_lines_in_a_log_a_bar_on_a_terminal_nothing_when_quiet():
 
 
 def test_set_outputs_write_every_frame_and_the_k_worst_pictures(tmp_path):
-    from tdcnet_jax import evaluation_outputs, metrics
+    from tdcnet_jax.evaluation import metrics, set_outputs
 
     rng = np.random.default_rng(5)
     n, b, h, w, k = 11, 4, 12, 16, 3
@@ -260,7 +261,7 @@ def test_set_outputs_write_every_frame_and_the_k_worst_pictures(tmp_path):
     raw = np.where(mask, 0.0, gt).astype(np.float32)
     rgb = rng.random((n, h, w, 3)).astype(np.float32)
     ids = [f"scene{i}/D435" for i in range(n)]
-    outputs = evaluation_outputs.SetOutputs("a:test", tmp_path, num_first=2, num_worst=k)
+    outputs = set_outputs.SetOutputs("a:test", tmp_path, num_first=2, num_worst=k)
     per_image_fn = jax.jit(functools.partial(metrics.per_image_metrics, protocol="full"))
     counts_fn = jax.jit(functools.partial(metrics.masked_pixel_counts, protocol="full"))
     for s in range(0, n, b):  # the last batch padded with copies marked invalid

@@ -8,7 +8,7 @@ import optax
 import pytest
 
 from configs.default import get_config
-from tdcnet_jax import schedules
+from tdcnet_jax.training import schedules
 
 ALPHA = 0.1
 LOW = 0.1 * ALPHA

@@ -23,7 +23,8 @@ from conftest import xla_flags
 from flax import traverse_util
 from test_report import check_page
 
-from tdcnet_jax import checkpointing, per_image
+from tdcnet_jax import checkpoints
+from tdcnet_jax.evaluation import per_image
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 TINY = [
@@ -65,7 +66,7 @@ def _run(env, workdir, *extra, timeout=900, environ=None):
 
 
 def _params(workdir, step=None):
-    _, variables, _ = checkpointing.load(workdir, step)
+    _, variables, _ = checkpoints.load(workdir, step)
     return traverse_util.flatten_dict(variables)
 
 

@@ -15,8 +15,11 @@ import pytest
 from conftest import REPO_ROOT, TINY_MODEL, run_python
 
 from configs.default import get_config
-from tdcnet_jax import inference, losses, metrics, schedules, train_lib
+from tdcnet_jax import inference
+from tdcnet_jax.evaluation import metrics
 from tdcnet_jax.models import create_model
+from tdcnet_jax.objective import losses
+from tdcnet_jax.training import schedules, steps
 
 H = W = 32
 BATCH = 4
@@ -55,9 +58,9 @@ def _optim_config():
 def setup(four_devices):  # starts the 4-device subprocess first
     cfg = get_config()
     tx, lr_fn = schedules.create_optimizer(_optim_config(), STEPS_PER_EPOCH)
-    state = train_lib.create_train_state(create_model(**TINY), tx, jax.random.PRNGKey(0), (H, W),
+    state = steps.create_train_state(create_model(**TINY), tx, jax.random.PRNGKey(0), (H, W),
                                          lr_fn=lr_fn)
-    return dict(state=state, step=train_lib.make_train_step(cfg.loss), loss_config=cfg.loss,
+    return dict(state=state, step=steps.make_train_step(cfg.loss), loss_config=cfg.loss,
                 eval_step=make_eval_step(create_model(**TINY), cfg.loss))
 
 
@@ -186,17 +189,18 @@ import jax, jax.numpy as jnp, numpy as np
 sys.path.insert(0, "tests")
 from test_train_lib import TINY, H, W, STEPS_PER_EPOCH, make_batch, _optim_config, make_eval_step
 from configs.default import get_config
-from tdcnet_jax import schedules, sharding, train_lib
+from tdcnet_jax.runtime import sharding
+from tdcnet_jax.training import schedules, steps
 from tdcnet_jax.models import TDCNet, create_model
 
 assert jax.device_count() == 4
 cfg = get_config()
 tx, lr_fn = schedules.create_optimizer(_optim_config(), STEPS_PER_EPOCH)
 mesh = sharding.create_mesh()
-state = train_lib.create_train_state(create_model(**TINY), tx, jax.random.PRNGKey(0), (H, W),
+state = steps.create_train_state(create_model(**TINY), tx, jax.random.PRNGKey(0), (H, W),
                                      lr_fn=lr_fn, mesh=mesh)
 out = {f"init_{i}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(state.params))}
-step = train_lib.make_train_step(cfg.loss, mesh=mesh)
+step = steps.make_train_step(cfg.loss, mesh=mesh)
 eval_step = make_eval_step(create_model(**TINY), cfg.loss, mesh=mesh)
 losses = []
 for i in range(3):

@@ -10,8 +10,9 @@ import pytest
 from conftest import TINY_MODEL
 from flax import traverse_util
 
-from tdcnet_jax import checkpointing, warm_start
+from tdcnet_jax import checkpoints
 from tdcnet_jax.models import abstract_variables, create_model, model_config_dict
+from tdcnet_jax.training import warm_start
 
 TINY = dict(TINY_MODEL, stem_features=8, resnet_blocks=(1, 1, 1, 1), drop_path_rate=0.0)
 HW = (32, 32)
@@ -28,7 +29,7 @@ def numbered_variables(model, seed):
 def save(path, model, variables):
     config = {"model": model_config_dict(model),
               "data": {"image_size": list(HW), "depth_min": 0.0, "depth_max": 2.0}}
-    return checkpointing.save_model(path, variables, config)
+    return checkpoints.save_model(path, variables, config)
 
 
 @pytest.fixture(scope="module")
@@ -84,9 +85,9 @@ def test_not_strict_takes_what_matches_and_reports_the_rest(source):
     for key in taken:
         np.testing.assert_array_equal(got[key], src[key])
     # the others keep the values a fresh state of this model has
-    from tdcnet_jax import train_lib
+    from tdcnet_jax.training import steps
 
-    fresh_state = _flat(train_lib.create_train_state(variant, tx, rng, HW).params)
+    fresh_state = _flat(steps.create_train_state(variant, tx, rng, HW).params)
     for key in new:
         np.testing.assert_array_equal(got[key], fresh_state[key])
     assert [k for k in report.initialised if k.startswith("params/")] == [
@@ -118,12 +119,12 @@ def test_a_path_that_is_no_checkpoint_is_refused(tmp_path):
 
 def test_converted_official_checkpoint_at_step_0_and_a_mismatched_config(tmp_path,
                                                                           ref_cases_dir):
-    from tdcnet_jax import convert
+    from tdcnet_jax.checkpoints import convert
 
     out = tmp_path / "official"
     assert convert.main(["--torch", str(ref_cases_dir / "seed1_96x128_b2" / "state_dict.npz"),
                          "--out", str(out)]) == 0
-    _, converted, _ = checkpointing.load(out)
+    _, converted, _ = checkpoints.load(out)
     state, report = warm_start.warm_start_state(create_model(), optax.adamw(1e-4),
                                                 jax.random.PRNGKey(0), (96, 128), out)
     for name in ("params", "batch_stats"):
@@ -156,7 +157,7 @@ def _tiny_folder(root):
 
 def test_trainer_init_from_three_steps_and_resume_wins(tmp_path, source, capsys):
     from configs import default
-    from tdcnet_jax import trainer
+    from tdcnet_jax.training import trainer
 
     path, variables = source
     _tiny_folder(tmp_path / "captures")
@@ -176,11 +177,11 @@ def test_trainer_init_from_three_steps_and_resume_wins(tmp_path, source, capsys)
     trainer.train_and_evaluate(config, workdir, max_steps=3)
     text = capsys.readouterr().out
     assert f"init_from {path}: " in text and "resumed" not in text
-    _, after, _ = checkpointing.load(workdir, 3)
+    _, after, _ = checkpoints.load(workdir, 3)
     moved = [k for k, v in _flat(variables["params"]).items()
              if not np.array_equal(_flat(after["params"])[k], v)]
     assert len(moved) > len(_flat(variables["params"])) // 2  # three steps moved the weights
     trainer.train_and_evaluate(config, workdir, max_steps=3)  # the same command again
     text = capsys.readouterr().out
     assert "resumed from step 3 (init_from" in text and "tensors loaded" not in text
-    assert checkpointing.resolve(workdir).name == "3"
+    assert checkpoints.resolve(workdir).name == "3"

@@ -26,17 +26,19 @@ metrics and masked-pixel count), ``rmse_histogram_<set>.png`` and ``pictures/<se
 there is replaced only with --force (checked before the evaluation). --quiet: no progress
 output (else a bar on a terminal, a line per 10 % in a log).
 Wrong use (flag errors included) ends with one ``error: ...`` line on stderr and exit status 2
-(``tdcnet_jax.cli``; ``TDCNET_DEBUG=1``: the traceback instead).
+(``tdcnet_jax.commands.cli``; ``TDCNET_DEBUG=1``: the traceback instead).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from collections.abc import Sequence
 
 from absl import app, flags, logging
 
-from tdcnet_jax import cli, configs
+from tdcnet_jax import configs
+from tdcnet_jax.commands import cli
 
 FLAGS = flags.FLAGS
 
@@ -67,15 +69,6 @@ def define_flags() -> None:
     flags.DEFINE_bool("force", False, "replace the results.json --out already holds")
 
 
-def _expected_errors() -> tuple[type[BaseException], ...]:
-    from tdcnet_jax import checkpointing, config_validation, evaluation  # noqa: PLC0415
-    from tdcnet_jax.data import files  # noqa: PLC0415
-
-    return (checkpointing.CheckpointError, evaluation.EvaluationError,
-            files.DatasetNotFoundError, files.CorruptFileError, files.DepthUnitError,
-            config_validation.ConfigError)
-
-
 def _evaluate(argv: Sequence[str]) -> None:
     if len(argv) > 1:
         raise cli.UsageError(f"unexpected arguments: {' '.join(argv[1:])}")
@@ -87,33 +80,36 @@ def _evaluate(argv: Sequence[str]) -> None:
         # orbax and TFDS log every file at INFO and TFDS warns about folders it looks into;
         # errors that matter reach the user as the one line below.
         logging.set_verbosity(logging.ERROR)
-    from tdcnet_jax import config_validation, evaluation, host_memory, progress  # noqa: PLC0415
-    from tdcnet_jax.configs import default  # noqa: PLC0415
+    from tdcnet_jax import evaluation  # noqa: PLC0415
+    from tdcnet_jax.configs import (
+        default,  # noqa: PLC0415
+        validation,  # noqa: PLC0415
+    )
+    from tdcnet_jax.runtime import host_memory, progress  # noqa: PLC0415
 
     host_memory.retain_freed_memory()
     progress.set_quiet(FLAGS.quiet)
     config = cli.config_flag_value("config")
     if config is not None:
-        config_validation.validate(config)
-    splits = FLAGS.split
-    batch_size = FLAGS.batch_size
-    protocol, num_pictures, num_worst = FLAGS.protocol, FLAGS.num_pictures, FLAGS.num_worst
-    if config is not None:  # the flags win; then the --config's fields
-        splits = splits or config.data.get("eval") or None
-        batch_size = batch_size or config.get("eval_batch_size")
-        if not FLAGS["protocol"].present:
-            protocol = config.get("eval_protocol", protocol)
-        if not FLAGS["num_pictures"].present:
-            num_pictures = int(config.get("num_eval_pictures", num_pictures))
-        if not FLAGS["num_worst"].present:
-            num_worst = int(config.get("num_worst_pictures", num_worst))
+        validation.validate(config)
+    # The flags win; then the --config's evaluation fields; then (in evaluate_checkpoint) the
+    # checkpoint config's test sets and batch size.
+    present = {name: FLAGS[flag].value for name, flag in (
+        ("protocol", "protocol"), ("num_pictures", "num_pictures"), ("num_worst", "num_worst"))
+        if FLAGS[flag].present}
+    given = {"splits": FLAGS.split, "batch_size": FLAGS.batch_size, "baselines": None,
+             "protocol": FLAGS.protocol, "num_pictures": FLAGS.num_pictures,
+             "num_worst": FLAGS.num_worst}
+    if config is not None:
+        settings = evaluation.EvalSettings.from_config(
+            config, splits=FLAGS.split, batch_size=FLAGS.batch_size, **present)
+        given = dataclasses.asdict(settings)
+        given["splits"] = settings.splits or None
     data = (config or default.get_config()).data
     # Without --config the checkpoint's own generator settings name the synthetic scenes.
     synthetic = dict(data.get("synthetic") or {}) if config else {}
     done = evaluation.evaluate_checkpoint(
-        FLAGS.ckpt, data, splits=splits, step=FLAGS.step, protocol=protocol,
-        out_dir=FLAGS.out, force=FLAGS.force, num_pictures=num_pictures, num_worst=num_worst,
-        batch_size=batch_size,
+        FLAGS.ckpt, data, step=FLAGS.step, out_dir=FLAGS.out, force=FLAGS.force, **given,
         synthetic_scenes=synthetic.get("num_scenes"), synthetic_seed=synthetic.get("seed"),
         synthetic_sensors=synthetic.get("sensors"),
         progress=True)
@@ -130,7 +126,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     """``python evaluate.py ...`` (argv: the whole command line, default sys.argv)."""
     define_flags()
     cli.list_flags_in_help(__name__)
-    with cli.clean_errors((ValueError,)):  # --config NAME -> the config's file
+    with cli.clean_errors(()):  # --config NAME -> the config's file
         argv = configs.with_config_files(sys.argv if argv is None else argv)
-    app.run(lambda args: cli.run_main(_evaluate, args, expected=_expected_errors()),
+    app.run(lambda args: cli.run_main(_evaluate, args),
             argv=argv, flags_parser=cli.parse_flags)

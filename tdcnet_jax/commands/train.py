@@ -4,7 +4,7 @@ Any config field can be overridden: ``--config.batch_size=8 --config.optim.lr=5e
 same command again resumes from the latest checkpoint in ``--workdir``. Several hosts: start one
 process per host with ``--coordinator_address HOST:PORT --num_processes N --process_id I``.
 Progress: a bar on a terminal, a line per 10 % in a log, nothing with --quiet. Wrong use ends
-with one ``error: ...`` line and exit status 2 (``tdcnet_jax.cli``).
+with one ``error: ...`` line and exit status 2 (``tdcnet_jax.commands.cli``).
 """
 
 from __future__ import annotations
@@ -15,7 +15,8 @@ from collections.abc import Sequence
 
 from absl import app, flags, logging
 
-from tdcnet_jax import cli, configs
+from tdcnet_jax import configs
+from tdcnet_jax.commands import cli
 
 FLAGS = flags.FLAGS
 
@@ -38,19 +39,6 @@ def define_flags() -> None:
                       "training, evaluation)")
 
 
-def _expected_errors() -> tuple[type[BaseException], ...]:
-    """The library's errors about inputs (missing data or checkpoint, bad config values)."""
-    from tdcnet_jax.checkpointing import CheckpointError  # noqa: PLC0415
-    from tdcnet_jax.data.files import (  # noqa: PLC0415
-        CorruptFileError,
-        DatasetNotFoundError,
-        DepthUnitError,
-    )
-
-    return (CheckpointError, DatasetNotFoundError, CorruptFileError, DepthUnitError,
-            FileNotFoundError, ValueError)
-
-
 def _train(argv: Sequence[str]) -> None:
     del argv
     if not FLAGS["verbosity"].present:
@@ -58,7 +46,9 @@ def _train(argv: Sequence[str]) -> None:
         logging.set_verbosity(logging.ERROR)
     import jax  # noqa: PLC0415 (after the flags: --help stays fast)
 
-    from tdcnet_jax import config_validation, host_memory, progress, trainer  # noqa: PLC0415
+    from tdcnet_jax.configs import validation  # noqa: PLC0415
+    from tdcnet_jax.runtime import host_memory, progress  # noqa: PLC0415
+    from tdcnet_jax.training import trainer  # noqa: PLC0415
 
     host_memory.retain_freed_memory()  # before JAX makes its CPU client (see its docstring)
     progress.set_quiet(FLAGS.quiet)
@@ -69,8 +59,8 @@ def _train(argv: Sequence[str]) -> None:
         cli.fail("--workdir is required, e.g. --workdir runs/synthetic")
     # Before any work: the config's values, then the workdir (a workdir with checkpoints is
     # resumed).
-    with cli.clean_errors((config_validation.ConfigError,)):
-        config_validation.validate(config)
+    with cli.clean_errors(()):
+        validation.validate(config)
         cli.check_output_folder(FLAGS.workdir, "--workdir")
     if FLAGS.num_processes and FLAGS.num_processes > 1:
         # CPU processes exchange gradients through gloo (GPUs and TPUs use their own links).
@@ -80,7 +70,7 @@ def _train(argv: Sequence[str]) -> None:
                                    process_id=FLAGS.process_id)
     workdir = pathlib.Path(FLAGS.workdir).expanduser()
     cli.enable_compilation_cache(workdir / "jax_cache")
-    with cli.clean_errors(_expected_errors()):
+    with cli.clean_errors(()):
         summary = trainer.train_and_evaluate(config, workdir, max_steps=FLAGS.max_steps)
     if summary["preempted"]:
         print(f"stopped at step {summary['step']} (checkpoint saved)", flush=True)
@@ -94,7 +84,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     """``python train.py ...`` (argv: the whole command line, default sys.argv)."""
     define_flags()
     cli.list_flags_in_help(__name__)
-    with cli.clean_errors((ValueError,)):  # --config NAME -> the config's file
+    with cli.clean_errors(()):  # --config NAME -> the config's file
         argv = configs.with_config_files(sys.argv if argv is None else argv)
     app.run(_train, argv=argv,
             flags_parser=cli.parse_flags)

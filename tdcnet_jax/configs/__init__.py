@@ -12,6 +12,8 @@ import os
 import pathlib
 from collections.abc import Sequence
 
+from tdcnet_jax.errors import UsageError
+
 FOLDER = pathlib.Path(__file__).resolve().parent
 
 
@@ -30,7 +32,7 @@ def config_file(value: str) -> str:
     if os.path.exists(name) or "/" in name or name.endswith(".py"):
         return value
     if name not in names():
-        raise ValueError(f"--config {value}: no such file, nor a config name (one of "
+        raise UsageError(f"--config {value}: no such file, nor a config name (one of "
                          f"{', '.join(names())}; or a path such as configs/transcg.py)")
     return f"{FOLDER / name}.py{sep}{arg}"
 

@@ -21,7 +21,7 @@ What RGB-D cameras, their SDKs and ROS give, turned into what the model and the 
   so a point cloud gets no "flying pixels" between an object and what is behind it;
   ``bilinear`` blends across edges.
 - :func:`point_cloud`: depth + colour + K -> (N, 3) metres (camera frame: x right, y down,
-  z forward; 0-based pixel coordinates, as ``tdcnet_jax.geometry``) and (N, 3) colours.
+  z forward; 0-based pixel coordinates, as ``tdcnet_jax.objective.geometry``) and (N, 3) colours.
 
 Errors are ``CameraError`` (a ValueError) with one line naming the file or key.
 """
@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from tdcnet_jax.data import files
+from tdcnet_jax.errors import UserError
 
 # Metres per depth unit of each RealSense model's depth stream by default (get_depth_scale()).
 REALSENSE_DEPTH_SCALES = {
@@ -51,7 +52,7 @@ UPSAMPLING = ("nearest", "edge_aware", "bilinear")
 EDGE_RELATIVE_JUMP = 0.03
 
 
-class CameraError(ValueError):
+class CameraError(UserError):
     """Unusable camera data; the message is one line naming the file or key and what was
     expected."""
 

@@ -17,6 +17,8 @@ import os
 import pathlib
 from collections.abc import Sequence
 
+from tdcnet_jax.errors import UserError
+
 os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
 
 import cv2  # noqa: E402
@@ -29,11 +31,11 @@ class DatasetNotFoundError(FileNotFoundError):
     """A dataset folder (or a file every sample needs) is not where the layout says."""
 
 
-class CorruptFileError(ValueError):
+class CorruptFileError(UserError):
     """A file exists but cannot be decoded, or holds the wrong kind of array."""
 
 
-class DepthUnitError(ValueError):
+class DepthUnitError(UserError):
     """Depth values are plainly not in the unit the dataset's layout prescribes."""
 
 

@@ -16,7 +16,7 @@ Datasets are "name:split" specs joined by "+" (configs/default.py); a TFDS slice
 ``config.data.num_workers`` grain worker processes, a whole host batch per work item, so the
 batches do not depend on the number of workers. Each JAX process reads only its slice of every
 global batch (``sources`` docstring), and with a mesh the slices become global ``jax.Array``s
-through ``tdcnet_jax.sharding.host_to_global``, ``config.data.prefetch`` batches ahead.
+through ``tdcnet_jax.runtime.sharding.host_to_global``, ``config.data.prefetch`` batches ahead.
 
 The held-out validation slice of each training dataset is its last
 round(config.data.val_fraction * n) examples in stored order (mostly whole scenes, since the
@@ -134,7 +134,7 @@ def _device_batches(host: Iterator[dict], mesh, prefetch: int,
                     with_ids: bool) -> Iterator[Any]:
     """Host batches -> (global arrays on mesh | host numpy) [+ ids], ``prefetch`` in flight."""
     if mesh is not None:
-        from tdcnet_jax import sharding  # noqa: PLC0415
+        from tdcnet_jax.runtime import sharding  # noqa: PLC0415
 
     def convert(batch):
         batch = own_copy(batch)
@@ -268,7 +268,7 @@ def make_train_loader(data_config: Any, global_batch_size: int, seed: int, *, nu
     """
     process_index, process_count = _processes(process_index, process_count)
     if mesh is not None:
-        from tdcnet_jax import sharding  # noqa: PLC0415
+        from tdcnet_jax.runtime import sharding  # noqa: PLC0415
 
         sharding.check_batch_size(global_batch_size, mesh)
     specs = sources.parse_specs(data_config.train)
@@ -293,7 +293,7 @@ def _eval_loader(data_config: Any, specs: list[sources.Spec], segments_of, batch
                  process_index, process_count, mesh, with_ids: bool) -> EvalLoader:
     process_index, process_count = _processes(process_index, process_count)
     if mesh is not None:
-        from tdcnet_jax import sharding  # noqa: PLC0415
+        from tdcnet_jax.runtime import sharding  # noqa: PLC0415
 
         sharding.check_batch_size(batch_size, mesh)
     source_set = _source_set(data_config, specs)

@@ -1,5 +1,5 @@
 """Export of a TDCNet checkpoint to ONNX, for runtimes without JAX (e.g.
-``tdcnet_jax.openvino_runtime``).
+``tdcnet_jax.export.openvino_runtime``).
 
     python -m tdcnet_jax.export --ckpt DIR --out model.onnx
 

@@ -5,7 +5,7 @@ running statistics, reflection padding), and is written so that its gradients ar
 XLA backend: XLA:CPU computes the kernel gradient of a ``feature_group_count`` convolution and of a
 strided transposed convolution very slowly, so those two are expressed as slices and matrix
 products.
-(The plain convolutions are fast on CPU when compiled with ``tdcnet_jax.compiler_options``.)
+(The plain convolutions are fast on CPU when compiled with ``tdcnet_jax.runtime.compiler_options``.)
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@
 
 What the frames must be, and the errors bad ones raise (``InputError``), are in
 ``tdcnet_jax.predict.frames``; the command line (``python -m tdcnet_jax.predict``) is
-``tdcnet_jax.predict.cli``.
+``tdcnet_jax.commands.predict``.
 
 Steps, as in training (tdcnet_jax.data.preprocess): units -> metres with the strict range cut
 of the checkpoint's ``data`` config (depth outside [depth_min, depth_max] becomes missing), RGB
@@ -20,7 +20,7 @@ the measured depth is kept where it is valid and outside a user mask (``keep_mea
 
 CPU deployment without JAX compute: ``DepthCompleter.from_checkpoint(path, backend="openvino")``
 runs a model exported by ``python -m tdcnet_jax.export`` (``path``: the .onnx file, or a folder
-holding ``model.onnx``) with OpenVINO (``tdcnet_jax.openvino_runtime``; ``precision`` "bf16"
+holding ``model.onnx``) with OpenVINO (``tdcnet_jax.export.openvino_runtime``; ``precision`` "bf16"
 uses the CPU's bf16 units), with the same steps around it; the image size, depth range and
 depth_norm come from the exported file. On the command line: ``--backend openvino --precision
 bf16``.
@@ -35,8 +35,9 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
-from tdcnet_jax import checkpointing, inference, openvino_runtime
+from tdcnet_jax import checkpoints, inference
 from tdcnet_jax.data import camera, preprocess
+from tdcnet_jax.export import openvino_runtime
 from tdcnet_jax.predict.frames import Frame, InputError, prepare_frame
 
 __all__ = ["DepthCompleter", "Frame", "InputError", "completer_options"]
@@ -45,7 +46,7 @@ __all__ = ["DepthCompleter", "Frame", "InputError", "completer_options"]
 def completer_options(checkpoint_config: Mapping[str, Any], where: str) -> dict:
     """The ``DepthCompleter`` keywords a checkpoint's config fixes: image_size, depth_min,
     depth_max, depth_norm (CheckpointError naming ``where`` if the config lacks them)."""
-    data = checkpointing.eval_data_config(None, checkpoint_config, where)
+    data = checkpoints.eval_data_config(None, checkpoint_config, where)
     return {key: data[key] for key in ("image_size", "depth_min", "depth_max", "depth_norm")}
 
 
@@ -92,7 +93,7 @@ class DepthCompleter:
             return cls.from_exported(path, precision)
         if backend != "jax":
             raise ValueError(f"backend {backend!r}; expected 'jax' or 'openvino'")
-        model, variables, config = checkpointing.load(path, step)
+        model, variables, config = checkpoints.load(path, step)
         return cls(model, variables, **completer_options(config, str(path)))
 
     @classmethod
@@ -104,7 +105,7 @@ class DepthCompleter:
         meta = runner.metadata
         missing = [k for k in ("depth_min", "depth_max", "depth_norm") if k not in meta]
         if missing:
-            raise checkpointing.CheckpointError(
+            raise checkpoints.CheckpointError(
                 f"{file}: no {', '.join(missing)} in its metadata; export it with python -m "
                 f"tdcnet_jax.export")
         self = cls.__new__(cls)

@@ -33,6 +33,7 @@ import numpy as np
 
 from tdcnet_jax.data import camera, preprocess
 from tdcnet_jax.data.preprocess import cv2  # imported there with the EXR codec enabled
+from tdcnet_jax.errors import UserError
 
 INTEGER_DEFAULT_SCALE = 0.001  # metres per unit assumed for integer depth without a scale
 # The median valid depth (metres) of a real RGB-D frame lies in this range; outside it the
@@ -43,7 +44,7 @@ DEPTH_SUFFIXES = (".png", ".tif", ".tiff", ".npy", ".exr")
 MASK_SUFFIXES = (".png", ".bmp", ".tif", ".tiff", ".npy")
 
 
-class InputError(ValueError):
+class InputError(UserError):
     """Bad user input; the message is one line naming the file (or array) and the fix."""
 
 

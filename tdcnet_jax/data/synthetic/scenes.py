@@ -46,10 +46,10 @@ import pathlib
 import cv2
 import numpy as np
 
-from tdcnet_jax import progress
 from tdcnet_jax.data import SYNTHETIC_DEFAULTS, files, layouts
 from tdcnet_jax.data.synthetic import render as sr
 from tdcnet_jax.data.synthetic import sensor as ss
+from tdcnet_jax.runtime import progress
 
 _F = np.float32
 # Fast zlib level and the "up" filter (2 of every 3 rows of a blocky image repeat the row above);

@@ -14,7 +14,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from tdcnet_jax import geometry
+from tdcnet_jax.objective import geometry
 
 DEPTH_LOSSES = ("l2", "l1", "huber")
 COS_EPS = 1e-8  # PyTorch cosine_similarity's eps

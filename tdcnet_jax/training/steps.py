@@ -28,7 +28,8 @@ import optax
 from flax import struct
 from flax.training import train_state
 
-from tdcnet_jax import compiler_options, host_memory, losses, sharding
+from tdcnet_jax.objective import losses
+from tdcnet_jax.runtime import compiler_options, host_memory, sharding
 
 Batch = Mapping[str, jax.Array]
 

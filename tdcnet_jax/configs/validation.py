@@ -1,6 +1,6 @@
 """Checks an experiment config before any work: one line naming the field and what is expected.
 
-    config_validation.validate(config)        # raises ConfigError (a ValueError)
+    validation.validate(config)        # raises ConfigError (a ValueError)
 
 Only the fields a config has are checked (a config built for evaluation may lack the training
 ones). Unknown fields never reach this point: with ``lock_config=True`` ml_collections refuses
@@ -14,10 +14,12 @@ import math
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from tdcnet_jax.errors import UserError
+
 MIN_IMAGE_SIDE = 16  # the model pads to multiples of 16; a side below one patch has no content
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError):
     """A config value of the wrong type or out of range (the message names the field)."""
 
 

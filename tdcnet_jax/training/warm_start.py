@@ -1,6 +1,6 @@
 """Warm start: a step-0 train state on the weights of another checkpoint (fine-tuning).
 
-``init_from`` is anything ``checkpointing.load`` reads: a converted checkpoint directory
+``init_from`` is anything ``checkpoints.load`` reads: a converted checkpoint directory
 (``python -m tdcnet_jax.convert``), one step of a training run (``<workdir>/checkpoints/<N>``),
 a ``checkpoints/`` folder or a training workdir (its latest step). Its ``params`` and
 ``batch_stats`` replace the fresh ones; the optimizer state, the step and the rng are fresh.
@@ -24,10 +24,12 @@ import numpy as np
 import optax
 from flax import traverse_util
 
-from tdcnet_jax import checkpointing, train_lib
+from tdcnet_jax import checkpoints
+from tdcnet_jax.errors import UserError
+from tdcnet_jax.training import steps
 
 
-class WarmStartError(ValueError):
+class WarmStartError(UserError):
     """The source checkpoint does not fit the model (one line naming the parameter)."""
 
 
@@ -73,9 +75,9 @@ def load_variables(path: str | pathlib.Path, step: int | None = None
                    ) -> tuple[dict[str, Any], pathlib.Path]:
     """({"params", "batch_stats"}, the resolved checkpoint directory) of ``path``."""
     try:
-        directory = checkpointing.resolve(path, step)
-        _, variables, _ = checkpointing.load(directory)
-    except checkpointing.CheckpointError as e:
+        directory = checkpoints.resolve(path, step)
+        _, variables, _ = checkpoints.load(directory)
+    except checkpoints.CheckpointError as e:
         raise WarmStartError(f"init_from: {e}") from None
     return variables, directory
 
@@ -120,10 +122,10 @@ def warm_start_state(model, tx: optax.GradientTransformation, rng: jax.Array,
                      image_size: tuple[int, int], init_from: str | pathlib.Path, *,
                      strict: bool = True, lr_fn: Callable | None = None,
                      mesh: jax.sharding.Mesh | None = None
-                     ) -> tuple[train_lib.TrainState, WarmStartReport]:
+                     ) -> tuple[steps.TrainState, WarmStartReport]:
     """A step-0 ``TrainState`` of ``model`` with the variables of ``init_from`` and a fresh
     optimizer (``tx.init`` of those params). The rng, and the values of the tensors not taken
-    (strict=False), are those ``train_lib.create_train_state(model, tx, rng, ...)`` gives."""
+    (strict=False), are those ``steps.create_train_state(model, tx, rng, ...)`` gives."""
     source, directory = load_variables(init_from)
     name = f"init_from {directory}"
     init_rng, state_rng = jax.random.split(rng)
@@ -135,10 +137,10 @@ def warm_start_state(model, tx: optax.GradientTransformation, rng: jax.Array,
         {"params": shapes["params"], "batch_stats": shapes.get("batch_stats", {})}, source,
         strict=strict, source_name=name)
     if initialised:  # only now are fresh values needed (the same ones create_train_state makes)
-        fresh = train_lib.create_train_state(model, tx, rng, image_size)
+        fresh = steps.create_train_state(model, tx, rng, image_size)
         variables, loaded, initialised, unused = merge_variables(
             {"params": fresh.params, "batch_stats": fresh.batch_stats}, source, strict=False,
             source_name=name)
-    state = train_lib.train_state_from_variables(model, tx, variables, state_rng, lr_fn=lr_fn,
+    state = steps.train_state_from_variables(model, tx, variables, state_rng, lr_fn=lr_fn,
                                                  mesh=mesh)
     return state, WarmStartReport(directory, loaded, tuple(initialised), tuple(unused))

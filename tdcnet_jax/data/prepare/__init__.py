@@ -1,6 +1,6 @@
 """Dataset preparation: reads the user's download (or generates the synthetic scenes) and writes
 TFDS ArrayRecords. ``ensure_prepared`` / ``ensure_datasets`` prepare what a config needs on first
-use; the CLI prepares one dataset:
+use; the command (``tdcnet_jax.commands.prepare``) prepares one dataset:
 
     python -m tdcnet_jax.data.prepare --dataset transcg --manual_dir ~/data/transcg \\
         --data_dir ~/tensorflow_datasets [--config resized|native|all]
@@ -14,28 +14,24 @@ read or written).
 
 from __future__ import annotations
 
-import logging
 import os
 import pathlib
-import sys
 from collections.abc import Sequence
 from typing import Any
 
-from tdcnet_jax import cli
 from tdcnet_jax.data import (
     DATASETS,
     SYNTHETIC_DEFAULTS,
     builder_class,
-    files,
-    real_datasets,
     sources,
 )
 from tdcnet_jax.data.builder import CONFIG_NATIVE, CONFIG_RESIZED
+from tdcnet_jax.errors import UserError
 
 CONFIG_CHOICES = (CONFIG_RESIZED, CONFIG_NATIVE, "all")
 
 
-class PreparationError(ValueError):
+class PreparationError(UserError):
     """A dataset the config needs is neither prepared nor given a download folder (the one-line
     message says where to download it and which flag to set)."""
 
@@ -148,53 +144,3 @@ def ensure_datasets(data_config: Any) -> None:
         from jax.experimental import multihost_utils  # noqa: PLC0415
 
         multihost_utils.sync_global_devices("datasets prepared")
-
-
-def _prepare(argv: list[str] | None) -> None:
-    parser = cli.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--dataset", required=True, choices=real_datasets() + ("synthetic",))
-    parser.add_argument("--data_dir", required=True, help="TFDS folder to write to")
-    parser.add_argument("--manual_dir", help="the extracted download (real datasets)")
-    parser.add_argument("--config", default=CONFIG_RESIZED, choices=CONFIG_CHOICES,
-                        help="store the 240x320 resize, the native resolution, or both")
-    parser.add_argument("--num_threads", type=int, default=None,
-                        help="decoding threads (default: min(8, CPUs))")
-    parser.add_argument("--num_scenes", type=int, default=None, help="synthetic only")
-    parser.add_argument("--seed", type=int, default=None, help="synthetic only")
-    parser.add_argument("--sensors", default=None,
-                        help="synthetic only: sensor models that record each view, e.g. D435 or "
-                             "L515 (default D435,L515)")
-    args = parser.parse_args(argv)
-    # TFDS warns through absl about the folders it creates; errors reach the user as one line.
-    logging.getLogger("absl").setLevel(logging.ERROR)
-    cli.check_output_folder(args.data_dir, "--data_dir")  # before any reading or generating
-    if args.dataset == "synthetic":
-        from tdcnet_jax.data import synthetic  # noqa: PLC0415 (only this dataset needs it)
-
-        for flag, value, low in (("--num_scenes", args.num_scenes, 1), ("--seed", args.seed, 0)):
-            if value is not None and value < low:
-                raise cli.UsageError(f"{flag} {value}: expected an integer >= {low}")
-        kwargs = {k: v for k, v in (("num_scenes", args.num_scenes), ("seed", args.seed),
-                                    ("sensors", args.sensors)) if v is not None}
-        try:
-            synthetic.prepare(args.data_dir, **kwargs)
-        except ValueError as e:  # prepared already with other generator settings
-            raise PreparationError(str(e)) from e
-        return
-    if args.num_scenes is not None or args.seed is not None or args.sensors is not None:
-        parser.error("--num_scenes, --seed and --sensors apply to --dataset synthetic only")
-    if not args.manual_dir:
-        parser.error(f"--manual_dir (the extracted {args.dataset} download) is required")
-    prepare(args.dataset, manual_dir=args.manual_dir, data_dir=args.data_dir,
-            config=args.config, num_threads=args.num_threads)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """The CLI; bad input ends with one ``error:`` line and status 2 (``tdcnet_jax.cli``)."""
-    return cli.run_main(_prepare, argv, expected=(
-        files.DatasetNotFoundError, files.CorruptFileError, files.DepthUnitError,
-        PreparationError))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

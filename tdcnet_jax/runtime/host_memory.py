@@ -23,7 +23,7 @@ What it changes, for the whole process:
   64 MiB by glibc and always ``mmap`` blocks larger than that. A jitted call then returns when
   the step is done. GPU and TPU dispatch is unchanged. This holds only for inputs already on
   the device: ``on_device_now`` places numpy inputs first (the train step and the forward of
-  ``train_lib`` and ``inference`` call it; the input pipeline's prefetched batches are placed
+  ``steps`` and ``inference`` call it; the input pipeline's prefetched batches are placed
   already).
 
 It has to run before JAX creates its CPU client (the first computation or device query); later,

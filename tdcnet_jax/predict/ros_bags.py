@@ -36,6 +36,7 @@ import numpy as np
 
 from tdcnet_jax.data import camera as cam
 from tdcnet_jax.data import preprocess
+from tdcnet_jax.errors import UserError
 
 IMAGE = "sensor_msgs/msg/Image"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
@@ -52,7 +53,7 @@ OUT_ENCODINGS = ("32FC1", "16UC1")
 DEFAULT_MM = 0.001  # metres per unit of 16-bit depth images (REP 118)
 
 
-class BagError(ValueError):
+class BagError(UserError):
     """A bag that cannot be completed as asked; one line naming the bag, topic or message."""
 
 

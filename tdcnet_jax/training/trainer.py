@@ -12,7 +12,7 @@ the raw-depth and inpainting baselines, into ``<workdir>/results.json``.
 
 Fine-tuning: ``config.init_from`` (a converted checkpoint, a training step or a workdir) starts
 the run at step 0 with those params and batch_stats and a fresh optimizer
-(``tdcnet_jax.warm_start``; ``config.init_from_strict=False`` takes only the tensors whose path
+(``tdcnet_jax.training.warm_start``; ``config.init_from_strict=False`` takes only the tensors whose path
 and shape match). A workdir that already has checkpoints resumes instead, and says so.
 
 Outputs in ``workdir``: ``checkpoints/<step>/``, ``metrics.jsonl`` (one JSON object per log
@@ -38,17 +38,11 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from tdcnet_jax import (
-    checkpointing,
-    evaluation,
-    progress,
-    schedules,
-    sharding,
-    train_lib,
-    warm_start,
-)
+from tdcnet_jax import checkpoints, evaluation
 from tdcnet_jax.data import pipeline, prepare, sources
 from tdcnet_jax.models import create_model
+from tdcnet_jax.runtime import progress, sharding
+from tdcnet_jax.training import schedules, steps, warm_start
 
 
 class MetricWriter:
@@ -160,7 +154,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     tx, lr_fn = schedules.create_optimizer(config.optim, steps_per_epoch)
     scheduler = schedules.LossRatioScheduler.from_config(config.loss)
     host = _initial_host_state()
-    ckpt = checkpointing.TrainCheckpointManager(workdir / "checkpoints",
+    ckpt = checkpoints.TrainCheckpointManager(workdir / "checkpoints",
                                                 keep=config.keep_checkpoints)
     config_dict = config_to_dict(config)
 
@@ -174,7 +168,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
         for line in report.lines():
             print(line, flush=True)
     else:
-        state = train_lib.create_train_state(model, tx, rng, image_size, lr_fn=lr_fn, mesh=mesh)
+        state = steps.create_train_state(model, tx, rng, image_size, lr_fn=lr_fn, mesh=mesh)
     if latest is not None:
         state, data_state, host = ckpt.restore(latest, state, config_dict)
         train_loader.set_state(data_state)
@@ -184,9 +178,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
             f" (init_from {init_from} is not used: resuming the run in {workdir} wins)"
             if init_from else ""), flush=True)
 
-    train_step = train_lib.make_train_step(
+    train_step = steps.make_train_step(
         config.loss, mesh=mesh,
-        memory_optimized_schedule=train_lib.memory_optimized_schedule(config))
+        memory_optimized_schedule=steps.memory_optimized_schedule(config))
     writer = MetricWriter(workdir)
     step = int(jax.device_get(state.step)) + int(jax.device_get(state.skipped_steps))
     if step != train_loader.next_batch:
@@ -239,7 +233,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
                 host["epochs_done"] = epoch + 1
                 ckpt_metrics = None
                 if score is not None and math.isfinite(score):
-                    ckpt_metrics = {checkpointing.VAL_METRIC: score}
+                    ckpt_metrics = {checkpoints.VAL_METRIC: score}
                     if host["best_val_rmse"] is None or score < host["best_val_rmse"]:
                         host["best_val_rmse"], host["best_step"] = score, step
                 shown = "" if score is None else f", val {evaluation.SELECTION_METRIC} {score:.4f}"
@@ -291,7 +285,7 @@ def _window_means(window: list[Mapping[str, Any]], elapsed: float, batch_size: i
 
 
 def _validate(validation: evaluation.Evaluator | None,
-              state: train_lib.TrainState) -> tuple[dict[str, float], float | None]:
+              state: steps.TrainState) -> tuple[dict[str, float], float | None]:
     """The validation scalars for metrics.jsonl and the selection score (None: no validation)."""
     if validation is None:
         return {}, None
@@ -299,15 +293,16 @@ def _validate(validation: evaluation.Evaluator | None,
     return evaluation.scalars(results, prefix="val_"), validation.score(results)
 
 
-def variables_of(state: train_lib.TrainState) -> dict:
+def variables_of(state: steps.TrainState) -> dict:
     return {"params": state.params, "batch_stats": state.batch_stats}
 
 
-def final_evaluation(config, workdir: pathlib.Path, ckpt: checkpointing.TrainCheckpointManager,
-                     state: train_lib.TrainState, host: Mapping[str, Any], mesh) -> dict:
+def final_evaluation(config, workdir: pathlib.Path, ckpt: checkpoints.TrainCheckpointManager,
+                     state: steps.TrainState, host: Mapping[str, Any], mesh) -> dict:
     """Evaluates the selected checkpoint on every test set; writes results.json, report.html,
-    the per-image CSVs and the pictures."""
-    specs = sources.parse_eval_specs(config.data.eval) if config.data.eval else []
+    the per-image CSVs and the pictures (``evaluation.run_and_write``, as evaluate.py does)."""
+    settings = evaluation.EvalSettings.from_config(config)
+    specs = sources.parse_eval_specs(settings.splits) if settings.splits else []
     model = create_model(config.model)
     selected_by = (f"validation slice of {config.data.train} "
                    f"(val_fraction {config.data.val_fraction})")
@@ -315,8 +310,8 @@ def final_evaluation(config, workdir: pathlib.Path, ckpt: checkpointing.TrainChe
     if config.select_on_test and specs:
         # The official code's practice: select on the (first) test set, among the saved steps.
         first = evaluation.Evaluator.for_test_sets(
-            model, config.data, specs[:1], config.eval_batch_size, mesh=mesh,
-            protocol=config.eval_protocol, methods=("model",))
+            model, config.data, specs[:1], settings.batch_size, mesh=mesh,
+            protocol=settings.protocol, methods=("model",))
         scores = {s: first.score(first.run(variables_of(ckpt.restore(s, state)[0])))
                   for s in ckpt.all_steps()}
         best_step = min(scores, key=lambda s: (scores[s], s))
@@ -325,18 +320,13 @@ def final_evaluation(config, workdir: pathlib.Path, ckpt: checkpointing.TrainChe
         best_step = ckpt.latest_step()
         selected_by = "latest checkpoint (no validation metrics)"
     state, _, _ = ckpt.restore(best_step, state)
-    tests = evaluation.Evaluator.for_test_sets(
-        model, config.data, specs, config.eval_batch_size, mesh=mesh,
-        protocol=config.eval_protocol, picture_dir=workdir / evaluation.PICTURES_FOLDER,
-        num_pictures=int(config.get("num_eval_pictures", 0)), out_dir=workdir,
-        num_worst=int(config.get("num_worst_pictures", 0)), progress=jax.process_index() == 0)
-    results = tests.run(variables_of(state))
     checkpoint = ckpt.directory / str(best_step)
-    metadata = {"checkpoint": checkpoint, "step": best_step, "protocol": config.eval_protocol,
-                "selected_by": selected_by, "image_size": list(config.data.image_size)}
-    evaluation.write_results(workdir / evaluation.RESULTS_FILE, results, **metadata)
-    tests.write_report(metadata)
+    metadata = {"checkpoint": checkpoint, "step": best_step, "selected_by": selected_by,
+                "image_size": list(config.data.image_size)}
+    done = evaluation.run_and_write(model, variables_of(state), config.data, settings, workdir,
+                                    mesh=mesh, metadata=metadata,
+                                    progress=jax.process_index() == 0)
     if jax.process_index() == 0:
-        print(evaluation.format_table(results), flush=True)
-    return {"splits": results, "checkpoint": str(checkpoint), "step": best_step,
+        print(evaluation.format_table(done.results), flush=True)
+    return {"splits": done.results, "checkpoint": str(checkpoint), "step": best_step,
             "selected_by": selected_by}

@@ -34,7 +34,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from tdcnet_jax import per_image, report, visualize
+from tdcnet_jax.evaluation import per_image, report, visualize
 
 PICTURES_FOLDER = "pictures"
 ERROR_MAX = 0.10  # relative error at the error panel's top (the delta 1.10 threshold)

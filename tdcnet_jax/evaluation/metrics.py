@@ -129,7 +129,7 @@ class MetricAccumulator:
     """Host-side accumulation (float64) of ``metric_sums`` dicts over a dataset.
 
     ``result()`` divides every metric sum by the image ``count``; a pair ``<name>_sum`` /
-    ``<name>_pixels`` (``losses.loss_sums``, from ``train_lib.eval_step``) becomes the
+    ``<name>_pixels`` (``losses.loss_sums``, from ``steps.eval_step``) becomes the
     pixel-pooled ``<name>`` (0 when no pixel was selected).
     """
 

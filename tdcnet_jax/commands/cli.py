@@ -1,4 +1,4 @@
-"""The one error path of every command line (train, evaluate, predict, convert, prepare).
+"""The one error path of every command line (train, evaluate, predict, convert, prepare, export).
 
 Bad input ends a command with one line on stderr, ``error: <what is wrong and the fix>``, and
 exit status 2 (``EXIT_BAD_INPUT``); nothing else is printed, no traceback. With the environment
@@ -7,13 +7,14 @@ does not expect (bugs) always keep their traceback.
 
 A command routes through it in one of three ways:
 
-- ``run_main(main_fn, argv, expected=(SomeError, ...))``: calls ``main_fn(argv)`` and turns the
-  listed error types (and ``UsageError``) into the one line; returns the exit status.
+- ``run_main(main_fn, argv, expected=(SomeError, ...))``: calls ``main_fn(argv)`` and turns
+  ``UserError`` (and the listed error types) into the one line; returns the exit status.
 - ``fail(message)`` / ``raise UsageError(message)`` inside a command: wrong use found by hand.
 - ``ArgumentParser`` (argparse) and ``parse_flags`` (absl): flag errors in the same format.
 
-This module imports nothing from ``tdcnet_jax``, so that any layer's command (``convert``,
-``data.prepare``) can use it without an import that climbs the layers.
+The errors themselves (``UserError``, ``UsageError``) live in ``tdcnet_jax.errors``, below every
+layer, so that the library raises them without knowing the commands; the output-folder check is
+``tdcnet_jax.runtime.output_folder``.
 """
 
 from __future__ import annotations
@@ -27,27 +28,11 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any, NoReturn
 
-EXIT_BAD_INPUT = 2
-DEBUG_ENV = "TDCNET_DEBUG"
+from tdcnet_jax.errors import EXIT_BAD_INPUT, USER_ERRORS, UsageError, UserError, debug, one_line
+from tdcnet_jax.runtime.output_folder import check_output_folder, output_folder_problem
 
-
-class UsageError(Exception):
-    """Wrong use of a command (a missing flag, flags that do not go together)."""
-
-
-def debug() -> bool:
-    """True when ``TDCNET_DEBUG`` asks for tracebacks instead of one-line errors."""
-    return os.environ.get(DEBUG_ENV, "").strip().lower() not in ("", "0", "false", "no")
-
-
-def one_line(error: BaseException | str) -> str:
-    """A message on one line (multi-line data-layer messages keep their first lines and the
-    download hint; the folder-tree diagram is left out)."""
-    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
-    if len(lines) <= 1:
-        return lines[0] if lines else type(error).__name__
-    keep = lines[:2] + [line for line in lines[2:] if line.startswith("Download")][:1]
-    return " ".join(keep)
+__all__ = ["EXIT_BAD_INPUT", "UsageError", "UserError", "check_output_folder",
+           "output_folder_problem"]
 
 
 def report(error: BaseException | str) -> int:
@@ -69,7 +54,7 @@ def run_main(main_fn: Callable[[Any], int | None], argv: Any = None, *,
     """
     try:
         status = main_fn(argv)
-    except (UsageError, *expected) as e:
+    except (*USER_ERRORS, *expected) as e:
         if debug():
             raise
         return report(e)
@@ -77,11 +62,11 @@ def run_main(main_fn: Callable[[Any], int | None], argv: Any = None, *,
 
 
 @contextlib.contextmanager
-def clean_errors(expected: Sequence[type[BaseException]]):
+def clean_errors(expected: Sequence[type[BaseException]] = ()):
     """``run_main``'s rule for a block: the ``expected`` errors end the program with one line."""
     try:
         yield
-    except (UsageError, *expected) as e:
+    except (*USER_ERRORS, *expected) as e:
         if debug():
             raise
         fail(e)
@@ -136,29 +121,6 @@ def flag_error_line(error: BaseException, argv: Sequence[str] = ()) -> str:
         rest = " ".join(lines[1:])
         return f"{flag}: no such config field" + (f". {rest}" if rest else "")
     return " ".join(lines) or type(error).__name__
-
-
-def output_folder_problem(folder: str | os.PathLike) -> str | None:
-    """Why ``folder`` cannot be made or written in (checked before any work), or None.
-    Creates nothing."""
-    folder = pathlib.Path(folder).expanduser().absolute()
-    if folder.exists() and not folder.is_dir():
-        return f"{folder} is a file, not a folder"
-    existing = folder
-    while not existing.exists():
-        existing = existing.parent
-    if not existing.is_dir():
-        return f"{folder} cannot be made: {existing} is a file"
-    if not os.access(existing, os.W_OK | os.X_OK):
-        return f"{folder}: cannot write in {existing}"
-    return None
-
-
-def check_output_folder(folder: str | os.PathLike, flag: str) -> None:
-    """``output_folder_problem`` as a UsageError naming ``flag`` (e.g. "--workdir")."""
-    problem = output_folder_problem(folder)
-    if problem:
-        raise UsageError(f"{flag}: {problem}")
 
 
 def list_flags_in_help(module_name: str) -> None:

@@ -1,4 +1,4 @@
-"""Official PyTorch TDCNet weights -> Flax variables, and the ``python -m tdcnet_jax.convert`` CLI.
+"""Official PyTorch TDCNet weights -> Flax variables (the command: ``tdcnet_jax.commands.convert``).
 
     python -m tdcnet_jax.convert --torch TransCG_checkpoint.7z --out checkpoints/transcg_official
     python -m tdcnet_jax.convert --torch checkpoint.tar --out DIR     # .tar / .pth / .pt / .npz
@@ -18,12 +18,9 @@ I/groups, O); 1x1 Conv2d and Linear -> Dense (I, O); ConvTranspose2d (I, O, kH, 
 
 from __future__ import annotations
 
-import argparse
-import os
 import pathlib
 import re
 import shutil
-import sys
 import tempfile
 from collections.abc import Mapping
 from typing import Any
@@ -33,7 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import traverse_util
 
-from tdcnet_jax import checkpointing, cli
+from tdcnet_jax.checkpoints import model_files
+from tdcnet_jax.errors import UserError
 from tdcnet_jax.models import TDCNet, abstract_variables, model_config_dict
 from tdcnet_jax.models.swin import relative_position_index
 
@@ -76,7 +74,7 @@ _MODULE_RULES = [  # (flax module-path regex, torch module path), applied to the
 ]
 
 
-class ConversionError(ValueError):
+class ConversionError(UserError):
     """An official checkpoint that cannot be read, or whose state_dict does not match the model
     (the message names the file or the offending keys)."""
 
@@ -295,57 +293,28 @@ def read_state_dict_loaded(path: pathlib.Path) -> Mapping[str, Any]:
     return {k: np.asarray(v.numpy()) for k, v in _load_torch_file(path).items()}
 
 
-def check_output(out: pathlib.Path, source: pathlib.Path, force: bool) -> None:
-    """Refuses --out before any work: an input, a file, occupied without --force, unwritable."""
-    if out.resolve() == source.resolve() or source.resolve().is_relative_to(out.resolve()):
-        raise InputFileError(f"--out {out} is (or holds) the input {source}; choose another "
-                             f"folder")
-    if out.exists() and not out.is_dir():
-        raise InputFileError(f"--out {out} is a file; expected a folder for the checkpoint")
-    if out.is_dir() and any(out.iterdir()) and not force:
-        raise InputFileError(f"{out} exists and is not empty (use --force to overwrite)")
-    parent = out.parent if not out.exists() else out
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
-        raise InputFileError(f"--out {out}: cannot write in {parent}")
+def convert_file(source: str | pathlib.Path, out: str | pathlib.Path) -> int:
+    """The official checkpoint file ``source`` as our model checkpoint in the folder ``out``
+    (replacing it); returns the number of parameters.
 
-
-def _convert(argv: list[str] | None) -> None:
-    parser = cli.ArgumentParser(description=__doc__.splitlines()[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--torch", required=True, help="official checkpoint (.7z/.tar/.pth/.npz)")
-    parser.add_argument("--out", required=True, help="output checkpoint directory")
-    parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
-    args = parser.parse_args(argv)
-    out = pathlib.Path(args.out)
-    check_output(out, pathlib.Path(args.torch), args.force)
-    state_dict = read_state_dict(args.torch)
+    Written beside ``out``, then moved into place: an old checkpoint is replaced only by a
+    complete new one. Raises InputFileError / ConversionError naming ``source``.
+    """
+    source, out = pathlib.Path(source), pathlib.Path(out)
+    state_dict = read_state_dict(source)
     try:
         variables = from_torch_state_dict(state_dict)
     except ConversionError as e:
-        raise ConversionError(f"{args.torch}: {e}") from None
+        raise ConversionError(f"{source}: {e}") from None
     config = official_config()
-    config["source"] = str(pathlib.Path(args.torch).resolve())
-    # Written beside --out, then moved into place: an old checkpoint is replaced only by a
-    # complete new one.
+    config["source"] = str(source.resolve())
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
-        checkpointing.save_model(staging / "checkpoint", variables, config)
+        model_files.save_model(staging / "checkpoint", variables, config)
         if out.exists():
             shutil.rmtree(out)
         (staging / "checkpoint").rename(out)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
-    n = sum(x.size for x in jax.tree.leaves(variables["params"]))
-    print(f"converted {args.torch} -> {out} ({n:,} parameters)")
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m tdcnet_jax.convert``: bad input ends with one ``error:`` line, status 2."""
-    return cli.run_main(_convert, argv, expected=(ConversionError, checkpointing.CheckpointError))
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    return sum(x.size for x in jax.tree.leaves(variables["params"]))

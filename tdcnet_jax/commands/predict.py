@@ -8,7 +8,7 @@
         --rgb A.png --depth B.png --out C.png
 
 Inputs as in ``tdcnet_jax.predict.frames``. Every input is read and checked before anything is
-written; bad input ends with one ``error: ...`` line and exit status 2 (``tdcnet_jax.cli``).
+written; bad input ends with one ``error: ...`` line and exit status 2 (``tdcnet_jax.commands.cli``).
 
 Outputs, beside ``--out``: ``C.png`` the completed depth as a 16-bit PNG in the input's units
 (millimetres for float-metre input; values that do not fit 16 bits are written as 0),
@@ -26,7 +26,7 @@ printed with where it came from (``--depth_scale``, the ``--intrinsics`` camera 
 line per frame.
 
 ``--bag IN --out OUT``: a ROS 1 (.bag) or ROS 2 (folder) bag of colour and depth images is
-completed into a new bag of the same kind (``tdcnet_jax.bags``; needs the ``[ros]`` extra).
+completed into a new bag of the same kind (``tdcnet_jax.predict.ros_bags``; needs the ``[ros]`` extra).
 
 The compiled model is kept in JAX's persistent compilation cache (``--compile_cache``, default
 ``$JAX_COMPILATION_CACHE_DIR`` or ``~/.cache/tdcnet_jax/jax_cache``): the first run says
@@ -51,17 +51,18 @@ from collections.abc import Sequence
 import jax
 import numpy as np
 
-from tdcnet_jax import (
-    checkpointing,
-    cli,
-    compile_cache,
-    host_memory,
-    openvino_runtime,
-    progress,
-    visualize,
-)
+from tdcnet_jax import checkpoints
+from tdcnet_jax.commands import cli
 from tdcnet_jax.data import camera, preprocess
-from tdcnet_jax.predict import EXPORTED_NAME, DepthCompleter, completer_options, exported_file
+from tdcnet_jax.evaluation import visualize
+from tdcnet_jax.export import openvino_runtime
+from tdcnet_jax.predict import (
+    EXPORTED_NAME,
+    DepthCompleter,
+    compile_cache,
+    completer_options,
+    exported_file,
+)
 from tdcnet_jax.predict.frames import (
     DEPTH_SUFFIXES,
     MASK_SUFFIXES,
@@ -75,6 +76,7 @@ from tdcnet_jax.predict.frames import (
     prepare_frame,
     read_image,
 )
+from tdcnet_jax.runtime import host_memory, progress
 
 PREVIEW_SUFFIX = "_preview.png"
 BACKENDS = ("jax", "openvino")
@@ -236,7 +238,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                         help="folder of JAX's persistent compilation cache, --backend jax "
                              "(default $JAX_COMPILATION_CACHE_DIR or "
                              "~/.cache/tdcnet_jax/jax_cache; 'none' to disable)")
-    bag = parser.add_argument_group("--bag mode (tdcnet_jax.bags)")
+    bag = parser.add_argument_group("--bag mode (tdcnet_jax.predict.ros_bags)")
     bag.add_argument("--color_topic", default=None)
     bag.add_argument("--depth_topic", default=None)
     bag.add_argument("--info_topic", default=None)
@@ -392,15 +394,15 @@ def _warm(completer: DepthCompleter, args: argparse.Namespace, cache) -> None:
 
 def run_bag(args: argparse.Namespace, cache) -> None:
     """--bag mode: completes the bag into a new bag of the same kind."""
-    from tdcnet_jax import bags  # noqa: PLC0415
+    from tdcnet_jax.predict import ros_bags  # noqa: PLC0415
 
     scale = (check_depth_scale(args.depth_scale, "--depth_scale")
              if args.depth_scale is not None else None)
     src, dst = pathlib.Path(args.bag), pathlib.Path(args.out)
-    bags.check_output(src, dst)
+    ros_bags.check_output(src, dst)
     completer = load_completer(args)
     _warm(completer, args, cache)
-    print(f"depth scale of 16-bit depth: {scale or bags.DEFAULT_MM:g} m per unit ("
+    print(f"depth scale of 16-bit depth: {scale or ros_bags.DEFAULT_MM:g} m per unit ("
           + ("from --depth_scale" if scale else "REP 118 millimetres; pass --depth_scale "
              "if the driver differs") + "); 32FC1 depth is metres")
 
@@ -409,12 +411,12 @@ def run_bag(args: argparse.Namespace, cache) -> None:
                          keep_measured=args.keep_measured)
 
     try:
-        summary = bags.complete_bag(
+        summary = ros_bags.complete_bag(
             complete, src, dst, color_topic=args.color_topic, depth_topic=args.depth_topic,
             info_topic=args.info_topic, tolerance_s=args.tolerance, out_topic=args.out_topic,
             out_encoding=args.out_encoding, copy_input=args.copy_input, depth_scale=scale,
             batch_size=args.batch_size)
-    except bags.BagError as e:
+    except ros_bags.BagError as e:
         raise InputError(str(e)) from None
     if summary.missing_pixels:
         print(f"{src}: {summary.missing_pixels} NaN/inf depth pixels read as missing depth")
@@ -433,7 +435,7 @@ def run(args: argparse.Namespace) -> None:
         return
     completer = None
     if args.backend == "jax":  # only the config: inputs are checked before the weights load
-        data = completer_options(checkpointing.load_config(args.ckpt, args.step), args.ckpt)
+        data = completer_options(checkpoints.load_config(args.ckpt, args.step), args.ckpt)
         depth_range = (data["depth_min"], data["depth_max"])
     else:  # the range is in the exported file
         completer = load_completer(args)
@@ -488,7 +490,7 @@ def _main(argv: Sequence[str] | None) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """The CLI; returns the exit status (2 on bad input, with one line on stderr)."""
-    return cli.run_main(_main, argv, expected=(InputError, checkpointing.CheckpointError))
+    return cli.run_main(_main, argv)
 
 
 if __name__ == "__main__":
