@@ -59,7 +59,7 @@ def _prepare(argv: list[str] | None) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """The CLI; bad input ends with one ``error:`` line and status 2 (``tdcnet_jax.commands.cli``)."""
+    """Bad input ends with one ``error:`` line and status 2 (``tdcnet_jax.commands.cli``)."""
     return cli.run_main(_prepare, argv)
 
 

@@ -18,6 +18,8 @@ from typing import Any
 
 import ml_collections
 
+from tdcnet_jax.errors import UserError
+
 BACKBONE = "dual-branch backbone selection (ClearGrasp Real-novel)"
 INPUT = "dual-branch input selection (ClearGrasp Real-novel)"
 FUSION = "MFFM module (TransCG)"
@@ -74,7 +76,7 @@ ROWS = {
 
 def get_config(row: str = "") -> ml_collections.ConfigDict:
     if row not in ROWS:
-        raise ValueError(f"configs/ablation.py:{row}: expected one of {sorted(ROWS)}")
+        raise UserError(f"configs/ablation.py:{row}: expected one of {sorted(ROWS)}")
     entry = ROWS[row]
     config = importlib.import_module(f"tdcnet_jax.configs.{BASES[entry.table]}").get_config()
     config.model.update(entry.model)

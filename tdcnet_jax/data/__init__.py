@@ -17,6 +17,8 @@ import dataclasses
 import importlib
 from typing import Any
 
+from tdcnet_jax.errors import UserError
+
 
 @dataclasses.dataclass(frozen=True)
 class Dataset:
@@ -54,7 +56,7 @@ def real_datasets() -> tuple[str, ...]:
 def builder_class(name: str):
     """The registered TFDS builder class of dataset ``name`` (imports its module)."""
     if name not in DATASETS:
-        raise ValueError(f"unknown dataset {name!r}; known: {sorted(DATASETS)}")
+        raise UserError(f"unknown dataset {name!r}; known: {sorted(DATASETS)}")
     builder = DATASETS[name].builder
     if not isinstance(builder, str):
         return builder

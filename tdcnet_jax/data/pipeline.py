@@ -38,6 +38,7 @@ import grain
 import numpy as np
 
 from tdcnet_jax.data import preprocess, sources
+from tdcnet_jax.errors import UserError
 
 STATE_VERSION = 1
 
@@ -202,17 +203,17 @@ class TrainLoader:
         if isinstance(state, (str, bytes)):
             state = json.loads(state)
         if state.get("version") != STATE_VERSION:
-            raise ValueError(f"data iterator state version {state.get('version')}; "
+            raise UserError(f"data iterator state version {state.get('version')}; "
                              f"expected {STATE_VERSION}")
         saved = json.loads(json.dumps(state["plan"]))
         current = json.loads(json.dumps(self._fingerprint))
         if saved != current:
             diff = {k: (saved.get(k), current.get(k)) for k in set(saved) | set(current)
                     if saved.get(k) != current.get(k)}
-            raise ValueError(f"data iterator state is for another input order: {diff} "
+            raise UserError(f"data iterator state is for another input order: {diff} "
                              "(saved, current)")
         if not 0 <= int(state["next_batch"]) <= self.num_batches:
-            raise ValueError(f"data iterator state at batch {state['next_batch']}, beyond the "
+            raise UserError(f"data iterator state at batch {state['next_batch']}, beyond the "
                              f"{self.num_batches} batches of this loader")
         self.close()
         self.next_batch = int(state["next_batch"])
@@ -327,7 +328,7 @@ def make_val_loader(data_config: Any, batch_size: int, *, process_index: int | N
         out = [sources.Segment(d, n - val_count(n, val_fraction), val_count(n, val_fraction))
                for d, n in enumerate(sizes)]
         if not any(s.length for s in out):
-            raise ValueError(f"no validation examples: val_fraction={val_fraction} of "
+            raise UserError(f"no validation examples: val_fraction={val_fraction} of "
                              f"{data_config.train} with sizes {list(sizes)}")
         return out
 

@@ -30,6 +30,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from tdcnet_jax.data import DATASETS, builder_class, preprocess
+from tdcnet_jax.errors import UserError
 
 STORE_CONFIGS = {True: "resized", False: "native"}
 BATCH_KEYS = ("rgb", "depth", "depth_gt", "mask", "loss_mask", "loss_mask_dilated", "intrinsics",
@@ -64,10 +65,10 @@ def parse_specs(text: str) -> list[Spec]:
         part = part.strip()
         name, sep, split = part.partition(":")
         if not sep or not name.strip() or not split.strip():
-            raise ValueError(f"dataset spec {part!r} in {text!r}: expected 'name:split'")
+            raise UserError(f"dataset spec {part!r} in {text!r}: expected 'name:split'")
         specs.append(Spec(name.strip(), split.strip()))
     if len({str(s) for s in specs}) != len(specs):
-        raise ValueError(f"dataset specs {text!r}: an entry appears twice")
+        raise UserError(f"dataset specs {text!r}: an entry appears twice")
     return specs
 
 
@@ -82,9 +83,9 @@ def parse_eval_specs(text: str) -> list[str]:
         if part.strip():
             out.append("+".join(str(s) for s in parse_specs(part)))
     if not out:
-        raise ValueError(f"no test set in {text!r}: expected comma-separated 'name:split'")
+        raise UserError(f"no test set in {text!r}: expected comma-separated 'name:split'")
     if len(set(out)) != len(out):
-        raise ValueError(f"test sets {text!r}: one appears twice")
+        raise UserError(f"test sets {text!r}: one appears twice")
     return out
 
 
@@ -94,7 +95,7 @@ def parse_weights(text: str, num: int) -> tuple[float, ...] | None:
         return None
     weights = tuple(float(w) for w in str(text).split(","))
     if len(weights) != num or min(weights) < 0 or sum(weights) <= 0:
-        raise ValueError(f"mixture weights {text!r}: expected {num} numbers >= 0, not all 0")
+        raise UserError(f"mixture weights {text!r}: expected {num} numbers >= 0, not all 0")
     total = sum(weights)
     return tuple(w / total for w in weights)
 
@@ -117,7 +118,7 @@ def open_source(spec: Spec, data_dir: str, store_resized: bool):
     if not builder.is_prepared():
         raise FileNotFoundError(f"dataset {full} is not prepared under {data_dir}; {prepare_hint}")
     if spec.base_split not in builder.info.splits:
-        raise ValueError(
+        raise UserError(
             f"{spec}: {full} under {data_dir} has splits {sorted(builder.info.splits)}; a split "
             "whose folder was absent (or empty) at preparation time is not written")
     return tfds.data_source(full, split=spec.split, data_dir=data_dir)
@@ -205,7 +206,7 @@ class TrainPlan:
                  global_batch: int, process_index: int, process_count: int,
                  num_epochs: int, weights: Sequence[float] | None = None):
         if global_batch % process_count:
-            raise ValueError(f"global batch {global_batch} is not divisible by "
+            raise UserError(f"global batch {global_batch} is not divisible by "
                              f"{process_count} processes")
         self.segments = tuple(segments)
         self.seed = int(seed)
@@ -218,10 +219,10 @@ class TrainPlan:
             weights, self.epoch_draws)
         for seg, count in zip(self.segments, self.counts):
             if count and not seg.length:
-                raise ValueError("a mixture entry with weight > 0 has no samples")
+                raise UserError("a mixture entry with weight > 0 has no samples")
         self.steps_per_epoch = self.epoch_draws // self.global_batch
         if self.steps_per_epoch == 0:
-            raise ValueError(f"an epoch of {self.epoch_draws} samples holds no batch of "
+            raise UserError(f"an epoch of {self.epoch_draws} samples holds no batch of "
                              f"{self.global_batch}")
         self.num_batches = self.steps_per_epoch * int(num_epochs)
         self._offsets = np.cumsum([0] + self.counts)
@@ -248,7 +249,7 @@ class EvalPlan:
     def __init__(self, segments: Sequence[Segment], *, global_batch: int, process_index: int,
                  process_count: int):
         if global_batch % process_count:
-            raise ValueError(f"batch {global_batch} is not divisible by {process_count} "
+            raise UserError(f"batch {global_batch} is not divisible by {process_count} "
                              "processes")
         self.segments = tuple(segments)
         self.global_batch = int(global_batch)
@@ -256,7 +257,7 @@ class EvalPlan:
         self.process_index = int(process_index)
         self.num_examples = sum(s.length for s in self.segments)
         if self.num_examples == 0:
-            raise ValueError("evaluation set is empty")
+            raise UserError("evaluation set is empty")
         self.num_batches = -(-self.num_examples // self.global_batch)
         self._offsets = np.cumsum([0] + [s.length for s in self.segments])
 

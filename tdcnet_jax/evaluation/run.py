@@ -5,8 +5,9 @@
                          metadata={"checkpoint": ..., "step": ..., "selected_by": ...})
     done = evaluate_checkpoint("runs/synthetic", config.data, out_dir=...)   # evaluate.py's work
 
-``run_and_write`` (``test_evaluator``, then ``write_evaluation``) writes ``out_dir/results.json`` (``results``), ``report.html``,
-``per_image_<set>.csv``, ``rmse_histogram_<set>.png`` and ``pictures/<set>/*.png``.
+``run_and_write`` (``test_evaluator``, then ``write_evaluation``) writes
+``out_dir/results.json`` (``results``), ``report.html``, ``per_image_<set>.csv``,
+``rmse_histogram_<set>.png`` and ``pictures/<set>/*.png``.
 """
 
 from __future__ import annotations

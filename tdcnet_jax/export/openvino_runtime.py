@@ -19,6 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from tdcnet_jax.errors import UserError
+
 PRECISIONS = {"f32": "f32", "bf16": "bf16", "auto": None}
 METADATA_KEY = "tdcnet_jax"  # the exporter's metadata_props entry (JSON)
 MISSING = ("the OpenVINO backend needs the openvino package: pip install -e \".[openvino]\" in "
@@ -48,7 +50,7 @@ class OpenVINOModel:
     def __init__(self, path: str | os.PathLike, precision: str = "auto", device: str = "CPU",
                  num_threads: int | None = None):
         if precision not in PRECISIONS:
-            raise ValueError(f"precision {precision!r}; expected one of {tuple(PRECISIONS)}")
+            raise UserError(f"precision {precision!r}; expected one of {tuple(PRECISIONS)}")
         if not os.path.isfile(path):
             raise FileNotFoundError(f"{path}: no exported model there (python -m "
                                     f"tdcnet_jax.export --ckpt DIR --out {path})")
@@ -60,12 +62,12 @@ class OpenVINOModel:
         try:
             self._model = self._core.read_model(self.path)
         except RuntimeError:  # OpenVINO's reader raises a multi-line C++ trace
-            raise ValueError(f"{path}: OpenVINO cannot read it as a model (damaged, cut short or "
+            raise UserError(f"{path}: OpenVINO cannot read it as a model (damaged, cut short or "
                              f"not an ONNX file); write it again with python -m "
                              f"tdcnet_jax.export") from None
         names = sorted(p.get_any_name() for p in self._model.inputs)
         if names != ["depth", "rgb"]:
-            raise ValueError(f"{path}: inputs {names}; expected 'rgb' and 'depth' (a model "
+            raise UserError(f"{path}: inputs {names}; expected 'rgb' and 'depth' (a model "
                              f"written by tdcnet_jax.export)")
         self.metadata = self._read_metadata()
         shape = self._model.input("depth").get_partial_shape()  # (batch, H, W), H, W static
@@ -105,7 +107,7 @@ class OpenVINOModel:
         depth = np.ascontiguousarray(depth, np.float32)
         h, w = self.image_size
         if rgb.shape[1:] != (h, w, 3) or depth.shape != rgb.shape[:3]:
-            raise ValueError(f"OpenVINO model {self.path}: inputs rgb {rgb.shape} and depth "
+            raise UserError(f"OpenVINO model {self.path}: inputs rgb {rgb.shape} and depth "
                              f"{depth.shape}; expected (B, {h}, {w}, 3) and (B, {h}, {w})")
         self.compiled(rgb.shape[0])
         out = self._requests[rgb.shape[0]].infer({"rgb": rgb, "depth": depth})

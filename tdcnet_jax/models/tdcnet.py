@@ -5,8 +5,8 @@
     RGB ++ depth -> SwinBranch (B) ---> F_trans(1..4)-+
 
 Each branch's backbone and input, and the multi-scale fusion, are options (the paper's ablations;
-see ``TDCNet``). Inputs are NHWC; the official model is NCHW, and ``tdcnet_jax.checkpoints.convert`` maps its
-weights.
+see ``TDCNet``). Inputs are NHWC; the official model is NCHW, and
+``tdcnet_jax.checkpoints.convert`` maps its weights.
 """
 
 from __future__ import annotations

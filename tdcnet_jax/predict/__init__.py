@@ -37,6 +37,7 @@ import numpy as np
 
 from tdcnet_jax import checkpoints, inference
 from tdcnet_jax.data import camera, preprocess
+from tdcnet_jax.errors import UserError
 from tdcnet_jax.export import openvino_runtime
 from tdcnet_jax.predict.frames import Frame, InputError, prepare_frame
 
@@ -89,10 +90,10 @@ class DepthCompleter:
         ``from_exported``; ``precision`` applies to it only)."""
         if backend == "openvino":
             if step is not None:
-                raise ValueError("step: an exported model holds one set of weights")
+                raise UserError("step: an exported model holds one set of weights")
             return cls.from_exported(path, precision)
         if backend != "jax":
-            raise ValueError(f"backend {backend!r}; expected 'jax' or 'openvino'")
+            raise UserError(f"backend {backend!r}; expected 'jax' or 'openvino'")
         model, variables, config = checkpoints.load(path, step)
         return cls(model, variables, **completer_options(config, str(path)))
 
@@ -178,7 +179,7 @@ class DepthCompleter:
             return []
         batch_size = len(frames) if batch_size is None else int(batch_size)
         if batch_size < 1:
-            raise ValueError(f"batch_size {batch_size}: expected >= 1")
+            raise UserError(f"batch_size {batch_size}: expected >= 1")
         outputs = []
         for start in range(0, len(frames), batch_size):
             chunk = frames[start:start + batch_size]
@@ -199,7 +200,7 @@ class DepthCompleter:
         pixel, including readings through transparent surfaces: give the objects' mask.
         """
         if upsampling not in camera.UPSAMPLING:
-            raise ValueError(f"upsampling {upsampling!r}: expected one of {camera.UPSAMPLING}")
+            raise UserError(f"upsampling {upsampling!r}: expected one of {camera.UPSAMPLING}")
         out = camera.upsample_depth(prediction, frame.hw, upsampling)
         if keep_measured:
             keep = frame.depth > 0
@@ -213,7 +214,7 @@ class DepthCompleter:
         """Completed depth, (H, W) float32 metres at each frame's resolution:
         ``finish(frame, p, keep_measured, upsampling)`` of each of ``predict_frames``."""
         if upsampling not in camera.UPSAMPLING:
-            raise ValueError(f"upsampling {upsampling!r}: expected one of {camera.UPSAMPLING}")
+            raise UserError(f"upsampling {upsampling!r}: expected one of {camera.UPSAMPLING}")
         frames = list(frames)
         return [self.finish(f, p, keep_measured, upsampling)
                 for f, p in zip(frames, self.predict_frames(frames, batch_size))]
@@ -241,7 +242,7 @@ class DepthCompleter:
         with keep_measured=True. NaN / inf depth is missing (as 0).
         """
         if mask is not None and not keep_measured:
-            raise ValueError("mask is only used with keep_measured=True (the prediction is "
+            raise UserError("mask is only used with keep_measured=True (the prediction is "
                              "returned everywhere otherwise)")
         listed = isinstance(rgb, (list, tuple))
         rgb_arr = None if listed else np.asarray(rgb)

@@ -21,6 +21,8 @@ from typing import Any
 
 import optax
 
+from tdcnet_jax.errors import UserError
+
 BETA_MODES = ("adaptive", "fixed")
 
 
@@ -35,7 +37,7 @@ class LossRatioScheduler:
                  ratio_threshold: float = 1.05, reduced_factor: float = 0.1,
                  sticky: bool = True):
         if mode not in BETA_MODES:
-            raise ValueError(f"schedules: beta_mode must be one of {BETA_MODES}, got {mode!r}")
+            raise UserError(f"schedules: beta_mode must be one of {BETA_MODES}, got {mode!r}")
         self.alpha = float(alpha)
         self.mode = mode
         self.ratio_threshold = float(ratio_threshold)
@@ -95,7 +97,7 @@ def lr_schedule(lr: float, milestones: Sequence[int], gamma: float,
     lr * gamma ** (number of milestones <= e).
     """
     if steps_per_epoch < 1:
-        raise ValueError(f"schedules: steps_per_epoch must be >= 1, got {steps_per_epoch}")
+        raise UserError(f"schedules: steps_per_epoch must be >= 1, got {steps_per_epoch}")
     boundaries: dict[int, float] = {}
     for m in milestones:
         step = int(m) * steps_per_epoch

@@ -12,8 +12,8 @@ the raw-depth and inpainting baselines, into ``<workdir>/results.json``.
 
 Fine-tuning: ``config.init_from`` (a converted checkpoint, a training step or a workdir) starts
 the run at step 0 with those params and batch_stats and a fresh optimizer
-(``tdcnet_jax.training.warm_start``; ``config.init_from_strict=False`` takes only the tensors whose path
-and shape match). A workdir that already has checkpoints resumes instead, and says so.
+(``tdcnet_jax.training.warm_start``; ``config.init_from_strict=False`` takes only the tensors
+whose path and shape match). A workdir that already has checkpoints resumes instead, and says so.
 
 Outputs in ``workdir``: ``checkpoints/<step>/``, ``metrics.jsonl`` (one JSON object per log
 line), TensorBoard event files (``tensorboard/``: the scalars, and every epoch the preview of

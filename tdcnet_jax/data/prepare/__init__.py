@@ -38,7 +38,7 @@ class PreparationError(UserError):
 
 def _configs(config: str) -> list[str]:
     if config not in CONFIG_CHOICES:
-        raise ValueError(f"config {config!r}: expected one of {CONFIG_CHOICES}")
+        raise UserError(f"config {config!r}: expected one of {CONFIG_CHOICES}")
     return [CONFIG_RESIZED, CONFIG_NATIVE] if config == "all" else [config]
 
 

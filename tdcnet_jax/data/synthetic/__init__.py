@@ -40,6 +40,7 @@ import shutil
 from collections.abc import Sequence
 
 from tdcnet_jax.data import SYNTHETIC_DEFAULTS
+from tdcnet_jax.errors import UserError
 
 NAME = "synthetic_transparent"
 RAW_FOLDER = "raw"  # DST/synthetic_transparent/raw: the generated TransCG-layout scenes
@@ -88,7 +89,7 @@ def prepare(data_dir: str | os.PathLike, num_scenes: int = SYNTHETIC_DEFAULTS["n
                                    num_threads=num_threads)
     previous = json.loads(record.read_text()) if record.is_file() else None
     if previous is not None and previous != gen.to_json():
-        raise ValueError(f"{folder} holds {NAME} generated with {previous}, not "
+        raise UserError(f"{folder} holds {NAME} generated with {previous}, not "
                          f"{gen.to_json()}; use another data_dir or delete {folder}")
     if builder.is_prepared():
         print(f"{NAME}/{config}: already prepared in {builder.data_dir}; nothing to do")

@@ -49,6 +49,7 @@ import numpy as np
 from tdcnet_jax.data import SYNTHETIC_DEFAULTS, files, layouts
 from tdcnet_jax.data.synthetic import render as sr
 from tdcnet_jax.data.synthetic import sensor as ss
+from tdcnet_jax.errors import UserError
 from tdcnet_jax.runtime import progress
 
 _F = np.float32
@@ -75,17 +76,17 @@ class GeneratorConfig:
         h, w = self.render_size
         nh, nw = ss.NATIVE_SIZE
         if nh % h or nw % w:
-            raise ValueError(f"GeneratorConfig.render_size {self.render_size} must divide the "
+            raise UserError(f"GeneratorConfig.render_size {self.render_size} must divide the "
                              f"native size {ss.NATIVE_SIZE}")
         if self.num_scenes < 2:
-            raise ValueError(f"GeneratorConfig.num_scenes must be >= 2 (one train, one test "
+            raise UserError(f"GeneratorConfig.num_scenes must be >= 2 (one train, one test "
                              f"scene), got {self.num_scenes}")
         if self.perspectives < 1:
-            raise ValueError(f"GeneratorConfig.perspectives must be >= 1, got {self.perspectives}")
+            raise UserError(f"GeneratorConfig.perspectives must be >= 1, got {self.perspectives}")
         known = [s.name for s in ss.SENSORS]
         if not self.sensors or set(self.sensors) - set(known) or len(set(self.sensors)) != len(
                 self.sensors):
-            raise ValueError(f"GeneratorConfig.sensors {self.sensors}: expected distinct names "
+            raise UserError(f"GeneratorConfig.sensors {self.sensors}: expected distinct names "
                              f"among {known}")
 
     @property
@@ -311,7 +312,7 @@ def generate_raw(raw_dir: str | os.PathLike, config: GeneratorConfig = Generator
     if meta_path.exists():
         existing = files.read_json(meta_path)
         if existing.get("generator") != config.to_json():
-            raise ValueError(f"{meta_path} was generated with {existing.get('generator')}, not "
+            raise UserError(f"{meta_path} was generated with {existing.get('generator')}, not "
                              f"{config.to_json()}; use another data_dir or delete {raw}")
         return existing
     raw.mkdir(parents=True, exist_ok=True)
