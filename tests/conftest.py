@@ -63,6 +63,9 @@ REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 def pytest_configure(config):
     config.addinivalue_line(
+        "markers", "slow: end-to-end runs of the commands, install venvs and default-XLA "
+        "full-model gradients; .ci/run runs them after the fast suite (-m slow)")
+    config.addinivalue_line(
         "markers", "default_xla: runs in a child pytest at XLA's default optimization level "
         "(numerics of the full model's train mode; see XLA_TEST_FLAGS)")
 

@@ -132,9 +132,11 @@ def test_tiny_checkpoint_end_to_end(env, tiny_ckpt, tiny_run):
     assert f"{SPLIT} (4 images)" in proc.stdout
     assert proc.stdout.count("inpainted raw depth") == 1
 
-    results = json.loads((out / "results.json").read_text())
-    assert results["checkpoint"] == str(tiny_ckpt) and results["step"] is None
-    assert results["protocol"] == "official" and results["image_size"] == list(TINY_HW)
+    content = json.loads((out / "results.json").read_text())
+    meta, results = content["meta"], content["results"]
+    assert meta["checkpoint"] == str(tiny_ckpt) and meta["step"] is None
+    assert meta["protocol"] == "official" and meta["image_size"] == list(TINY_HW)
+    assert list(results) == [SPLIT]
     assert set(results[SPLIT]) == set(evaluation.METHODS) | {"num_images"}
     assert results[SPLIT]["num_images"] == 4
 
@@ -199,9 +201,10 @@ def test_converted_official_checkpoint_end_to_end(env, tiny_run, official_ckpt):
     assert f"{split} (2 images)" in proc.stdout
     assert "%" not in proc.stderr  # --quiet: no progress lines
     out = official_ckpt.with_name("official_eval")  # the default: beside the checkpoint
-    results = json.loads((out / "results.json").read_text())
-    assert results["image_size"] == [240, 320] and list(results)[-1] == split
-    assert results["protocol"] == "full"
+    content = json.loads((out / "results.json").read_text())
+    meta, results = content["meta"], content["results"]
+    assert meta["image_size"] == [240, 320] and list(results) == [split]
+    assert meta["protocol"] == "full"
     model = results[split]["model"]
     assert all(np.isfinite(v) for v in model.values()) and model["rmse"] > 0
     arrays = pipeline_arrays(local_data_config(env), split, (240, 320))

@@ -104,12 +104,14 @@ def uninterrupted(env):
 
 def test_uninterrupted_run_writes_results_and_logs(uninterrupted):
     results = json.loads((uninterrupted / "results.json").read_text())
-    split = results["synthetic_transparent:test"]
+    assert list(results["results"]) == ["synthetic_transparent:test"]
+    split = results["results"]["synthetic_transparent:test"]
     for method in ("model", "raw_depth", "inpainted_raw_depth"):
         assert set(split[method]) == {"mse", "rmse", "rel", "mae", "delta_1.05", "delta_1.10",
                                       "delta_1.25"}
-    assert results["selected_by"].startswith("validation slice of synthetic_transparent:train")
-    best = results["step"]
+    meta = results["meta"]
+    assert meta["selected_by"].startswith("validation slice of synthetic_transparent:train")
+    best = meta["step"]
     assert (uninterrupted / "checkpoints" / str(best)).is_dir()
     assert list((uninterrupted / "tensorboard").glob("events.out.tfevents.*"))
     assert list((uninterrupted / "pictures").rglob("*.png"))
@@ -151,7 +153,7 @@ def test_tensorboard_previews_every_epoch_and_the_final_report(uninterrupted):
         assert picture.shape[1] == 4 * 48 + 3 * 4 and picture.shape[0] > 32
 
     results = json.loads((uninterrupted / "results.json").read_text())
-    split = results["synthetic_transparent:test"]
+    split = results["results"]["synthetic_transparent:test"]
     rows = per_image.read_csv(uninterrupted / "per_image_synthetic_transparent_test.csv")
     assert len(rows["id"]) == split["num_images"]
     for method in ("model", "raw_depth", "inpainted_raw_depth"):
@@ -189,8 +191,8 @@ def test_sigkill_then_same_command_resumes_to_the_same_parameters(env, uninterru
     for key in a:
         np.testing.assert_allclose(np.asarray(b[key]), np.asarray(a[key]), rtol=1e-6,
                                    atol=1e-7, err_msg=str(key))
-    assert json.loads((workdir / "results.json").read_text())["step"] == \
-        json.loads((uninterrupted / "results.json").read_text())["step"]
+    assert json.loads((workdir / "results.json").read_text())["meta"]["step"] == \
+        json.loads((uninterrupted / "results.json").read_text())["meta"]["step"]
 
 
 def test_sigterm_saves_the_step_it_stopped_at(env):

@@ -109,6 +109,10 @@ def get_config() -> ml_collections.ConfigDict:
     config.checkpoint_every_steps = 1000  # and at the end of every epoch
     config.keep_checkpoints = 3  # latest ones kept, besides the best by validation RMSE
     config.eval_protocol = "official"  # "official" (144x256 nearest, docs/protocol.md 4) or "full"
+    # What the final evaluation scores beside the model (evaluation.EvalSettings reads these
+    # evaluation fields, data.eval included, in one place): a comma-separated subset of
+    # "raw_depth,inpainted_raw_depth", or "" for the model alone.
+    config.eval_baselines = "raw_depth,inpainted_raw_depth"
     # Checkpoint selection: by the validation slice of the training split (data.val_fraction).
     # The official code selected by test-split loss; select_on_test=True selects by the RMSE on
     # the first test set instead, and results.json says so.

@@ -74,6 +74,16 @@ def _ints(length: int | None, low: int, ascending: bool = False
     return check
 
 
+def _subset_of(*choices: str) -> Callable[[Any], str | None]:
+    def check(value):
+        names = [v.strip() for v in value.split(",")] if isinstance(value, str) else None
+        if names is None or any(n not in choices for n in names if n) or (
+                len([n for n in names if n]) != len({n for n in names if n})):
+            return f"expected a comma-separated subset of {','.join(choices)} (or '')"
+        return None
+    return check
+
+
 _CHECKS: dict[str, Callable[[Any], str | None]] = {
     "seed": _int_at_least(0),
     "batch_size": _int_at_least(1),
@@ -83,6 +93,8 @@ _CHECKS: dict[str, Callable[[Any], str | None]] = {
     "checkpoint_every_steps": _int_at_least(1),
     "keep_checkpoints": _int_at_least(1),
     "num_eval_pictures": _int_at_least(0),
+    "num_worst_pictures": _int_at_least(0),
+    "eval_baselines": _subset_of("raw_depth", "inpainted_raw_depth"),
     "eval_protocol": _one_of("official", "full"),
     "cpu_train_schedule": _one_of("auto", "default", "memory_optimized"),
     "data.image_size": _ints(2, MIN_IMAGE_SIDE),
