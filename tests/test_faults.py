@@ -503,7 +503,7 @@ def test_evaluate_checks_its_output_before_loading_the_model(tmp_path):
 
 
 def test_predict_checks_its_output_folder_before_running_the_model(tmp_path, capsys):
-    from tdcnet_jax.predict import cli as predict_cli
+    from tdcnet_jax.commands import predict as predict_cli
 
     checkpoint = _fake_checkpoint(tmp_path)
     rgb, depth = tmp_path / "rgb.png", tmp_path / "depth.png"

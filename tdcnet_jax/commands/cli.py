@@ -28,10 +28,18 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any, NoReturn
 
-from tdcnet_jax.errors import EXIT_BAD_INPUT, USER_ERRORS, UsageError, UserError, debug, one_line
+from tdcnet_jax.errors import (
+    DEBUG_ENV,
+    EXIT_BAD_INPUT,
+    USER_ERRORS,
+    UsageError,
+    UserError,
+    debug,
+    one_line,
+)
 from tdcnet_jax.runtime.output_folder import check_output_folder, output_folder_problem
 
-__all__ = ["EXIT_BAD_INPUT", "UsageError", "UserError", "check_output_folder",
+__all__ = ["DEBUG_ENV", "EXIT_BAD_INPUT", "UsageError", "UserError", "check_output_folder",
            "output_folder_problem"]
 
 
