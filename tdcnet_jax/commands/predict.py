@@ -8,7 +8,8 @@
         --rgb A.png --depth B.png --out C.png
 
 Inputs as in ``tdcnet_jax.predict.frames``. Every input is read and checked before anything is
-written; bad input ends with one ``error: ...`` line and exit status 2 (``tdcnet_jax.commands.cli``).
+written; bad input ends with one ``error: ...`` line and exit status 2
+(``tdcnet_jax.commands.cli``).
 
 Outputs, beside ``--out``: ``C.png`` the completed depth as a 16-bit PNG in the input's units
 (millimetres for float-metre input; values that do not fit 16 bits are written as 0),
@@ -26,7 +27,8 @@ printed with where it came from (``--depth_scale``, the ``--intrinsics`` camera 
 line per frame.
 
 ``--bag IN --out OUT``: a ROS 1 (.bag) or ROS 2 (folder) bag of colour and depth images is
-completed into a new bag of the same kind (``tdcnet_jax.predict.ros_bags``; needs the ``[ros]`` extra).
+completed into a new bag of the same kind (``tdcnet_jax.predict.ros_bags``; needs the ``[ros]``
+extra).
 
 The compiled model is kept in JAX's persistent compilation cache (``--compile_cache``, default
 ``$JAX_COMPILATION_CACHE_DIR`` or ``~/.cache/tdcnet_jax/jax_cache``): the first run says
@@ -38,15 +40,21 @@ folder holding ``model.onnx``), run by OpenVINO on the CPU at ``--precision`` f3
 bf16 (the CPU's bf16 units, AMX or AVX512-BF16, where it has them). ``--precision`` is OpenVINO's
 inference precision only: with ``--backend jax`` it is refused, as the JAX model computes in the
 checkpoint's own ``model.dtype``. The backend and the precision that ran are printed.
+
+The module, top to bottom: ``PredictOptions`` (one typed field per flag) and ``parse_options``,
+which makes them once from the command line; the checks made before any work (the backend,
+the frames to read, every output writable by a real write); the model; the modes (frames,
+a file each or folders paired by stem; ``--bag``). The library (``tdcnet_jax.predict``) gets
+plain arguments, never the options.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import pathlib
 import sys
 from collections.abc import Sequence
+from typing import Literal, get_args
 
 import jax
 import numpy as np
@@ -78,117 +86,67 @@ from tdcnet_jax.predict.frames import (
 )
 from tdcnet_jax.runtime import host_memory, progress
 
+Backend = Literal["jax", "openvino"]
+Precision = Literal["f32", "bf16"]  # OpenVINO's INFERENCE_PRECISION_HINT
+PlyUpsampling = Literal["nearest", "edge_aware"]
+OutEncoding = Literal["32FC1", "16UC1"]
+BACKENDS: tuple[str, ...] = get_args(Backend)
+PRECISIONS: tuple[str, ...] = get_args(Precision)
+PLY_UPSAMPLINGS: tuple[str, ...] = get_args(PlyUpsampling)
+OUT_ENCODINGS: tuple[str, ...] = get_args(OutEncoding)
 PREVIEW_SUFFIX = "_preview.png"
-BACKENDS = ("jax", "openvino")
-PRECISIONS = ("f32", "bf16")  # OpenVINO's INFERENCE_PRECISION_HINT
 
+
+# ---- the options
 
 @dataclasses.dataclass(frozen=True)
-class Job:
-    """The files of one frame: inputs and the outputs it will write."""
+class PredictOptions:
+    """The command's options, one field per flag (``parse_options``; defaults as the flags').
 
-    rgb: pathlib.Path
-    depth: pathlib.Path
-    mask: pathlib.Path | None
+    --ckpt, --depth_scale, --intrinsics and --compile_cache keep the text as typed: the messages
+    quote it, and the last three are not only paths (a RealSense model name; fx,fy,cx,cy;
+    'none'). --clip and --preview_range are parsed to (MIN, MAX) metres; the choices
+    (``Backend``, ...) are checked by the parser.
+    """
+
+    ckpt: str
     out: pathlib.Path
+    # the model
+    step: int | None = None
+    backend: Backend = "jax"
+    precision: Precision | None = None  # None: f32, said as "the default"
+    compile_cache: str | None = None
+    batch_size: int = 1
+    # the frames (--rgb and --depth: files or folders), or a bag
+    rgb: pathlib.Path | None = None
+    depth: pathlib.Path | None = None
+    mask: pathlib.Path | None = None
+    bag: pathlib.Path | None = None
+    bgr: bool = False
+    depth_scale: str | None = None
+    intrinsics: str | None = None
+    keep_measured: bool = False
+    # the outputs
+    clip: tuple[float, float] | None = None  # metres
+    ply_upsampling: PlyUpsampling = "nearest"
+    preview_range: tuple[float, float] | None = None  # metres
+    quiet: bool = False
+    # --bag mode
+    color_topic: str | None = None
+    depth_topic: str | None = None
+    info_topic: str | None = None
+    tolerance: float = 0.02  # seconds
+    out_topic: str | None = None
+    out_encoding: OutEncoding = "32FC1"
+    copy_input: bool = False
 
     @property
-    def preview(self) -> pathlib.Path:
-        return self.out.with_name(self.out.stem + PREVIEW_SUFFIX)
-
-    @property
-    def ply(self) -> pathlib.Path:
-        return self.out.with_suffix(".ply")
-
-    @property
-    def npy(self) -> pathlib.Path:
-        return self.out.with_suffix(".npy")
+    def color_order(self) -> str:
+        return "bgr" if self.bgr else "rgb"
 
 
-def _by_stem(folder: pathlib.Path, suffixes: tuple[str, ...], what: str) -> dict:
-    files = {}
-    for p in sorted(folder.iterdir()):
-        if p.is_file() and p.suffix.lower() in suffixes:
-            if p.stem in files:
-                raise InputError(f"{p}: two {what} files named {p.stem!r} ({files[p.stem].name}, "
-                                 f"{p.name}); keep one per frame")
-            files[p.stem] = p
-    if not files:
-        raise InputError(f"{folder}: no {what} files ({', '.join(suffixes)}); check the folder")
-    return files
-
-
-def plan_jobs(rgb: str, depth: str, out: str, mask: str | None) -> list[Job]:
-    """The frames to process: one file each, or folders paired by file stem."""
-    rgb_p, depth_p, out_p = pathlib.Path(rgb), pathlib.Path(depth), pathlib.Path(out)
-    mask_p = pathlib.Path(mask) if mask else None
-    for p, what in ((rgb_p, "--rgb"), (depth_p, "--depth"), (mask_p, "--mask")):
-        if p is not None and not p.exists():
-            raise InputError(f"{p}: no such file or folder; check the {what} path")
-    if rgb_p.is_dir() != depth_p.is_dir() or (mask_p is not None
-                                              and mask_p.is_dir() != rgb_p.is_dir()):
-        raise InputError(f"{rgb_p}, {depth_p}: give --rgb, --depth (and --mask) either all as "
-                         f"files or all as folders")
-    if not rgb_p.is_dir():
-        if out_p.is_dir():
-            out_p = out_p / (rgb_p.stem + ".png")
-        elif out_p.suffix.lower() != ".png":
-            raise InputError(f"{out_p}: the output must be a .png file (or an existing folder)")
-        if not out_p.parent.is_dir():
-            raise InputError(f"{out_p}: folder {out_p.parent} does not exist; create it first")
-        return [Job(rgb_p, depth_p, mask_p, out_p)]
-    if out_p.exists() and not out_p.is_dir():
-        raise InputError(f"{out_p}: exists and is not a folder; with --rgb and --depth folders "
-                         f"--out is a folder")
-    rgbs = _by_stem(rgb_p, RGB_SUFFIXES, "rgb")
-    depths = _by_stem(depth_p, DEPTH_SUFFIXES, "depth")
-    masks = _by_stem(mask_p, MASK_SUFFIXES, "mask") if mask_p is not None else {}
-    for stem, p in list(rgbs.items()) + list(masks.items()):
-        if stem not in depths:
-            raise InputError(f"{p}: no depth file {stem}.* in {depth_p}; frames are paired by "
-                             f"file name")
-    for stem, p in depths.items():
-        if stem not in rgbs:
-            raise InputError(f"{p}: no rgb file {stem}.* in {rgb_p}; frames are paired by "
-                             f"file name")
-    if mask_p is not None:
-        for stem, p in rgbs.items():
-            if stem not in masks:
-                raise InputError(f"{p}: no mask file {stem}.* in {mask_p}; give one per frame")
-    return [Job(rgbs[s], depths[s], masks.get(s), out_p / f"{s}.png") for s in rgbs]
-
-
-def check_outputs(jobs: Sequence[Job], with_ply: bool) -> None:
-    """No output may overwrite an input or another frame's output; their folders must be
-    writable (checked before the model runs)."""
-    for folder in sorted({job.out.parent for job in jobs}):
-        problem = cli.output_folder_problem(folder)
-        if problem:
-            raise InputError(f"--out: {problem}")
-    inputs = {p.resolve() for j in jobs for p in (j.rgb, j.depth, j.mask) if p is not None}
-    seen = set()
-    for job in jobs:
-        for p in (job.out, job.npy, job.preview) + ((job.ply,) if with_ply else ()):
-            r = p.resolve()
-            if r in inputs:
-                raise InputError(f"{p}: this output would overwrite an input file; choose "
-                                 f"another --out")
-            if r in seen:
-                raise InputError(f"{p}: two frames would write this file; rename one frame")
-            seen.add(r)
-
-
-def load_frame(job: Job, depth_scale: float | None, depth_range: tuple[float, float],
-               color_order: str = "rgb") -> Frame:
-    """Reads and validates one job's files (InputError naming the file if bad)."""
-    rgb = read_image(job.rgb, "rgb")
-    depth = read_image(job.depth, "depth")
-    mask = read_image(job.mask, "mask") if job.mask is not None else None
-    return prepare_frame(rgb, depth, depth_scale, depth_range, mask,
-                         (str(job.rgb), str(job.depth), str(job.mask)), color_order)
-
-
-def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+def parse_options(argv: Sequence[str] | None) -> PredictOptions:
+    """The options of the command line; wrong use ends with one ``error:`` line (status 2)."""
     parser = cli.ArgumentParser(
         prog="python -m tdcnet_jax.predict",
         description="Complete the depth of RGB-D frames with a TDCNet checkpoint. Writes the "
@@ -232,7 +190,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                              "Open3D intrinsic_matrix; may hold depth_scale): also write a .ply")
     parser.add_argument("--clip", default=None,
                         help="MIN,MAX metres: the .ply keeps only points in this depth range")
-    parser.add_argument("--ply_upsampling", default="nearest", choices=["nearest", "edge_aware"],
+    parser.add_argument("--ply_upsampling", default="nearest", choices=PLY_UPSAMPLINGS,
                         help="model size -> frame size for the .ply (never blends two surfaces)")
     parser.add_argument("--compile_cache", default=None,
                         help="folder of JAX's persistent compilation cache, --backend jax "
@@ -246,7 +204,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                      help="seconds between paired colour and depth stamps")
     bag.add_argument("--out_topic", default=None,
                      help="default <ns>/completed_depth/image_raw beside the depth topic")
-    bag.add_argument("--out_encoding", default="32FC1", choices=["32FC1", "16UC1"],
+    bag.add_argument("--out_encoding", default="32FC1", choices=OUT_ENCODINGS,
                      help="32FC1 metres (NaN = none) or 16UC1 millimetres (0 = none)")
     bag.add_argument("--copy_input", action="store_true",
                      help="also copy every input message into the output bag")
@@ -278,7 +236,23 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     if args.backend == "openvino" and args.step is not None:
         parser.error("--step picks a training step of a JAX checkpoint; an exported model "
                      "(--backend openvino) holds one set of weights")
-    return args
+    return PredictOptions(
+        ckpt=args.ckpt, out=pathlib.Path(args.out), step=args.step, backend=args.backend,
+        precision=args.precision, compile_cache=args.compile_cache, batch_size=args.batch_size,
+        rgb=_path(args.rgb), depth=_path(args.depth),
+        mask=pathlib.Path(args.mask) if args.mask else None, bag=_path(args.bag),
+        bgr=args.bgr, depth_scale=args.depth_scale, intrinsics=args.intrinsics,
+        keep_measured=args.keep_measured,
+        clip=_metres_range("--clip", args.clip, non_negative=True),
+        ply_upsampling=args.ply_upsampling,
+        preview_range=_metres_range("--preview_range", args.preview_range, non_negative=False),
+        quiet=args.quiet, color_topic=args.color_topic, depth_topic=args.depth_topic,
+        info_topic=args.info_topic, tolerance=args.tolerance, out_topic=args.out_topic,
+        out_encoding=args.out_encoding, copy_input=args.copy_input)
+
+
+def _path(text: str | None) -> pathlib.Path | None:
+    return None if text is None else pathlib.Path(text)
 
 
 def _metres_range(flag: str, text: str | None, *,
@@ -296,12 +270,269 @@ def _metres_range(flag: str, text: str | None, *,
     return lo, hi
 
 
-def _preview_range(text: str | None) -> tuple[float, float] | None:
-    return _metres_range("--preview_range", text, non_negative=False)
+# ---- the checks before any work: the backend, the frames to read, every output
+
+def check_backend(backend: Backend, ckpt: str) -> None:
+    """What --backend needs, before any input is read or output written: openvino installed
+    and --ckpt an exported model; jax: --ckpt not an .onnx file (a folder may hold both)."""
+    exported = _exported_file(ckpt)
+    if backend == "jax":
+        if exported is not None and not pathlib.Path(ckpt).is_dir():
+            raise InputError(f"--ckpt {ckpt}: an exported model; run it with --backend "
+                             f"openvino, or give the checkpoint it came from")
+        return
+    if not openvino_runtime.available():
+        raise InputError(openvino_runtime.MISSING)
+    if exported is None:
+        path = pathlib.Path(ckpt)
+        what = (f"no {EXPORTED_NAME} in this folder" if path.is_dir() else
+                "not an .onnx file" if path.exists() else "no such file or folder")
+        raise InputError(f"--ckpt {ckpt}: {what}; --backend openvino runs a model "
+                         f"exported by python -m tdcnet_jax.export --ckpt CHECKPOINT --out "
+                         f"exported/{EXPORTED_NAME}")
 
 
-def _clip(text: str | None) -> tuple[float, float] | None:
-    return _metres_range("--clip", text, non_negative=True)
+def _exported_file(ckpt: str) -> pathlib.Path | None:
+    """The exported model ``ckpt`` names (the file, or a folder's model.onnx), or None."""
+    file = exported_file(ckpt)
+    return file if file.is_file() and file.suffix.lower() == ".onnx" else None
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    """The files of one frame: inputs and the outputs it will write."""
+
+    rgb: pathlib.Path
+    depth: pathlib.Path
+    mask: pathlib.Path | None
+    out: pathlib.Path
+
+    @property
+    def preview(self) -> pathlib.Path:
+        return self.out.with_name(self.out.stem + PREVIEW_SUFFIX)
+
+    @property
+    def ply(self) -> pathlib.Path:
+        return self.out.with_suffix(".ply")
+
+    @property
+    def npy(self) -> pathlib.Path:
+        return self.out.with_suffix(".npy")
+
+
+def plan_jobs(rgb: pathlib.Path, depth: pathlib.Path, out: pathlib.Path,
+              mask: pathlib.Path | None) -> list[Job]:
+    """The frames to process: one file each, or folders paired by file stem."""
+    for p, what in ((rgb, "--rgb"), (depth, "--depth"), (mask, "--mask")):
+        if p is not None and not p.exists():
+            raise InputError(f"{p}: no such file or folder; check the {what} path")
+    if rgb.is_dir() != depth.is_dir() or (mask is not None and mask.is_dir() != rgb.is_dir()):
+        raise InputError(f"{rgb}, {depth}: give --rgb, --depth (and --mask) either all as "
+                         f"files or all as folders")
+    if not rgb.is_dir():
+        if out.is_dir():
+            out = out / (rgb.stem + ".png")
+        elif out.suffix.lower() != ".png":
+            raise InputError(f"{out}: the output must be a .png file (or an existing folder)")
+        if not out.parent.is_dir():
+            raise InputError(f"{out}: folder {out.parent} does not exist; create it first")
+        return [Job(rgb, depth, mask, out)]
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a folder; with --rgb and --depth folders "
+                         f"--out is a folder")
+    rgbs = _by_stem(rgb, RGB_SUFFIXES, "rgb")
+    depths = _by_stem(depth, DEPTH_SUFFIXES, "depth")
+    masks = _by_stem(mask, MASK_SUFFIXES, "mask") if mask is not None else {}
+    for stem, p in list(rgbs.items()) + list(masks.items()):
+        if stem not in depths:
+            raise InputError(f"{p}: no depth file {stem}.* in {depth}; frames are paired by "
+                             f"file name")
+    for stem, p in depths.items():
+        if stem not in rgbs:
+            raise InputError(f"{p}: no rgb file {stem}.* in {rgb}; frames are paired by "
+                             f"file name")
+    if mask is not None:
+        for stem, p in rgbs.items():
+            if stem not in masks:
+                raise InputError(f"{p}: no mask file {stem}.* in {mask}; give one per frame")
+    return [Job(rgbs[s], depths[s], masks.get(s), out / f"{s}.png") for s in rgbs]
+
+
+def _by_stem(folder: pathlib.Path, suffixes: tuple[str, ...], what: str) -> dict:
+    files = {}
+    for p in sorted(folder.iterdir()):
+        if p.is_file() and p.suffix.lower() in suffixes:
+            if p.stem in files:
+                raise InputError(f"{p}: two {what} files named {p.stem!r} ({files[p.stem].name}, "
+                                 f"{p.name}); keep one per frame")
+            files[p.stem] = p
+    if not files:
+        raise InputError(f"{folder}: no {what} files ({', '.join(suffixes)}); check the folder")
+    return files
+
+
+def check_outputs(jobs: Sequence[Job], with_ply: bool) -> None:
+    """No output may overwrite an input or another frame's output; their folders must be
+    writable (a real write, before the model runs)."""
+    for folder in sorted({job.out.parent for job in jobs}):
+        problem = cli.output_folder_problem(folder)
+        if problem:
+            raise InputError(f"--out: {problem}")
+    inputs = {p.resolve() for j in jobs for p in (j.rgb, j.depth, j.mask) if p is not None}
+    seen = set()
+    for job in jobs:
+        for p in (job.out, job.npy, job.preview) + ((job.ply,) if with_ply else ()):
+            r = p.resolve()
+            if r in inputs:
+                raise InputError(f"{p}: this output would overwrite an input file; choose "
+                                 f"another --out")
+            if r in seen:
+                raise InputError(f"{p}: two frames would write this file; rename one frame")
+            seen.add(r)
+
+
+def check_bag_output(src: pathlib.Path, dst: pathlib.Path) -> None:
+    """The output bag: new, of the input's kind, in an existing folder (``ros_bags``), that
+    folder writable (a real write, before the model runs)."""
+    from tdcnet_jax.predict import ros_bags  # noqa: PLC0415 (the [ros] extra, --bag only)
+
+    ros_bags.check_output(src, dst)
+    problem = cli.output_folder_problem(dst.parent)
+    if problem:
+        raise InputError(f"--out: {problem}")
+
+
+# ---- the model
+
+def load_completer(backend: Backend, ckpt: str, step: int | None,
+                   precision: Precision | None) -> DepthCompleter:
+    """The model --backend names (``check_backend`` first); reads it, compiles nothing."""
+    if backend == "jax":
+        return DepthCompleter.from_checkpoint(ckpt, step)
+    try:
+        return DepthCompleter.from_checkpoint(_exported_file(ckpt), backend="openvino",
+                                              precision=precision or "f32")
+    except (FileNotFoundError, ValueError) as e:  # OpenVINOModel's one-line messages
+        raise InputError(str(e)) from None
+
+
+def _warm(completer: DepthCompleter, batch_size: int, precision: Precision | None, ckpt: str,
+          cache: pathlib.Path | None) -> None:
+    """Compiles the model for the batch size, then says which backend and precision run
+    (``precision``: the --precision asked, None for the default)."""
+    if completer.backend == "jax":
+        with compile_cache.announce(lambda line: print(line, flush=True), cache):
+            completer.warmup((batch_size,))
+        print(f"backend jax on {jax.default_backend()}, precision {completer.precision} (the "
+              f"checkpoint's model.dtype)", flush=True)
+        return
+    completer.warmup((batch_size,))
+    asked = precision or "f32"
+    ran = completer.precision
+    source = f"--precision {precision}" if precision else "the default"
+    note = "" if ran == asked else f"; {asked} asked, this CPU has no {asked} units"
+    print(f"backend openvino on the CPU, precision {ran} ({source}{note}; "
+          f"{_exported_file(ckpt)})", flush=True)
+
+
+# ---- the modes: frames (a file each, or folders), then --bag
+
+def run(options: PredictOptions) -> None:
+    """Validates every input, then completes and writes every frame (InputError on bad input)."""
+    check_backend(options.backend, options.ckpt)
+    cache = None
+    if options.backend == "jax":
+        cache = compile_cache.enable(compile_cache.resolve_dir(options.compile_cache))
+    if options.bag is not None:
+        run_bag(options, cache)
+    else:
+        run_frames(options, cache)
+
+
+def run_frames(options: PredictOptions, cache: pathlib.Path | None) -> None:
+    """--rgb and --depth files or folders: every frame is read and checked, every output
+    checked writable, then the model runs and each frame's outputs are written."""
+    completer = None
+    if options.backend == "jax":  # only the config: inputs are checked before the weights load
+        data = completer_options(checkpoints.load_config(options.ckpt, options.step),
+                                 options.ckpt)
+        depth_range = (data["depth_min"], data["depth_max"])
+    else:  # the range is in the exported file
+        completer = load_completer(options.backend, options.ckpt, options.step,
+                                   options.precision)
+        depth_range = completer.depth_range
+    cam = parse_camera(options.intrinsics) if options.intrinsics else None
+    depth_scale, source = _scale_source(options.depth_scale, options.intrinsics, cam)
+    k = cam.k if cam is not None else None
+    jobs = plan_jobs(options.rgb, options.depth, options.out, options.mask)
+    check_outputs(jobs, k is not None)
+    for job in jobs:  # every frame is read and checked before anything is written
+        frame = load_frame(job, depth_scale, depth_range, options.color_order)
+        if k is not None:
+            check_intrinsics(k, frame.hw, str(job.rgb))
+
+    if completer is None:
+        completer = load_completer(options.backend, options.ckpt, options.step,
+                                   options.precision)
+    jobs[0].out.parent.mkdir(parents=True, exist_ok=True)
+    _warm(completer, options.batch_size, options.precision, options.ckpt, cache)
+    said: set = set()
+    batch_size, keep_measured = options.batch_size, options.keep_measured
+    # (no bar over the checks above: wrong input must end with its one error line alone)
+    with progress.bar(total=len(jobs), desc="predict", unit="frame",
+                      quiet=True if len(jobs) == 1 else None) as bar:
+        for start in range(0, len(jobs), batch_size):
+            chunk = jobs[start:start + batch_size]
+            frames = [load_frame(job, depth_scale, depth_range, options.color_order)
+                      for job in chunk]
+            predictions = completer.predict_frames(frames, batch_size)
+            for job, frame, p in zip(chunk, frames, predictions):
+                _say_scale(frame, source, said)
+                if frame.nonfinite:
+                    print(f"{job.depth}: {frame.nonfinite} NaN/inf pixels read as missing depth")
+                depth = completer.finish(frame, p, keep_measured)
+                cloud = None
+                if k is not None:
+                    cloud = camera.point_cloud(
+                        completer.finish(frame, p, keep_measured, options.ply_upsampling),
+                        frame.rgb, k, options.clip)
+                write_outputs(job, frame, depth, options.preview_range, cloud)
+                bar.write(f"{job.out}  ({hw_text(frame.hw)}, completed depth "
+                          f"{float(depth.min()):.3f}-{float(depth.max()):.3f} m)")
+                bar.update(1)
+
+
+def _scale_source(depth_scale: str | None, intrinsics: str | None,
+                  cam: camera.Camera | None) -> tuple[float | None, str]:
+    """(the depth scale to read with, where it came from): --depth_scale, else the
+    --intrinsics camera file's, else None (the default for integer depth)."""
+    if depth_scale is not None:
+        return check_depth_scale(depth_scale, "--depth_scale"), \
+            f"from --depth_scale {depth_scale}"
+    if cam is not None and cam.depth_scale is not None:
+        return check_depth_scale(cam.depth_scale, intrinsics), \
+            f"from the camera file {intrinsics}"
+    return None, "default for integer depth; pass --depth_scale if the sensor differs"
+
+
+def load_frame(job: Job, depth_scale: float | None, depth_range: tuple[float, float],
+               color_order: str = "rgb") -> Frame:
+    """Reads and validates one job's files (InputError naming the file if bad)."""
+    rgb = read_image(job.rgb, "rgb")
+    depth = read_image(job.depth, "depth")
+    mask = read_image(job.mask, "mask") if job.mask is not None else None
+    return prepare_frame(rgb, depth, depth_scale, depth_range, mask,
+                         (str(job.rgb), str(job.depth), str(job.mask)), color_order)
+
+
+def _say_scale(frame: Frame, source: str, said: set) -> None:
+    if frame.unit == frame.scale:
+        text = f"depth scale {frame.scale:g} m per unit ({source})"
+    else:
+        text = "depth scale 1 (float depth: metres)"
+    if text not in said:
+        said.add(text)
+        print(text)
 
 
 def write_outputs(job: Job, frame: Frame, completed: np.ndarray,
@@ -317,105 +548,31 @@ def write_outputs(job: Job, frame: Frame, completed: np.ndarray,
     return info
 
 
-def _scale_source(args: argparse.Namespace, cam: camera.Camera | None) -> tuple[object, str]:
-    """(the depth scale to read with, where it came from)."""
-    if args.depth_scale is not None:
-        return check_depth_scale(args.depth_scale, "--depth_scale"), \
-            f"from --depth_scale {args.depth_scale}"
-    if cam is not None and cam.depth_scale is not None:
-        return check_depth_scale(cam.depth_scale, args.intrinsics), \
-            f"from the camera file {args.intrinsics}"
-    return None, "default for integer depth; pass --depth_scale if the sensor differs"
-
-
-def _say_scale(frame: Frame, source: str, said: set) -> None:
-    if frame.unit == frame.scale:
-        text = f"depth scale {frame.scale:g} m per unit ({source})"
-    else:
-        text = "depth scale 1 (float depth: metres)"
-    if text not in said:
-        said.add(text)
-        print(text)
-
-
-def _exported_file(ckpt: str) -> pathlib.Path | None:
-    """The exported model ``ckpt`` names (the file, or a folder's model.onnx), or None."""
-    file = exported_file(ckpt)
-    return file if file.is_file() and file.suffix.lower() == ".onnx" else None
-
-
-def check_backend(args: argparse.Namespace) -> None:
-    """What --backend needs, before any input is read or output written: openvino installed
-    and --ckpt an exported model; jax: --ckpt not an .onnx file (a folder may hold both)."""
-    exported = _exported_file(args.ckpt)
-    if args.backend == "jax":
-        if exported is not None and not pathlib.Path(args.ckpt).is_dir():
-            raise InputError(f"--ckpt {args.ckpt}: an exported model; run it with --backend "
-                             f"openvino, or give the checkpoint it came from")
-        return
-    if not openvino_runtime.available():
-        raise InputError(openvino_runtime.MISSING)
-    if exported is None:
-        path = pathlib.Path(args.ckpt)
-        what = (f"no {EXPORTED_NAME} in this folder" if path.is_dir() else
-                "not an .onnx file" if path.exists() else "no such file or folder")
-        raise InputError(f"--ckpt {args.ckpt}: {what}; --backend openvino runs a model "
-                         f"exported by python -m tdcnet_jax.export --ckpt CHECKPOINT --out "
-                         f"exported/{EXPORTED_NAME}")
-
-
-def load_completer(args: argparse.Namespace) -> DepthCompleter:
-    """The model --backend names (``check_backend`` first); reads it, compiles nothing."""
-    if args.backend == "jax":
-        return DepthCompleter.from_checkpoint(args.ckpt, args.step)
-    try:
-        return DepthCompleter.from_checkpoint(_exported_file(args.ckpt), backend="openvino",
-                                              precision=args.precision or "f32")
-    except (FileNotFoundError, ValueError) as e:  # OpenVINOModel's one-line messages
-        raise InputError(str(e)) from None
-
-
-def _warm(completer: DepthCompleter, args: argparse.Namespace, cache) -> None:
-    """Compiles the model for the batch size, then says which backend and precision run."""
-    if completer.backend == "jax":
-        with compile_cache.announce(lambda line: print(line, flush=True), cache):
-            completer.warmup((args.batch_size,))
-        print(f"backend jax on {jax.default_backend()}, precision {completer.precision} (the "
-              f"checkpoint's model.dtype)", flush=True)
-        return
-    completer.warmup((args.batch_size,))
-    asked = args.precision or "f32"
-    ran = completer.precision
-    source = f"--precision {args.precision}" if args.precision else "the default"
-    note = "" if ran == asked else f"; {asked} asked, this CPU has no {asked} units"
-    print(f"backend openvino on the CPU, precision {ran} ({source}{note}; "
-          f"{_exported_file(args.ckpt)})", flush=True)
-
-
-def run_bag(args: argparse.Namespace, cache) -> None:
+def run_bag(options: PredictOptions, cache: pathlib.Path | None) -> None:
     """--bag mode: completes the bag into a new bag of the same kind."""
     from tdcnet_jax.predict import ros_bags  # noqa: PLC0415
 
-    scale = (check_depth_scale(args.depth_scale, "--depth_scale")
-             if args.depth_scale is not None else None)
-    src, dst = pathlib.Path(args.bag), pathlib.Path(args.out)
-    ros_bags.check_output(src, dst)
-    completer = load_completer(args)
-    _warm(completer, args, cache)
+    scale = (check_depth_scale(options.depth_scale, "--depth_scale")
+             if options.depth_scale is not None else None)
+    src, dst = options.bag, options.out
+    check_bag_output(src, dst)
+    completer = load_completer(options.backend, options.ckpt, options.step, options.precision)
+    _warm(completer, options.batch_size, options.precision, options.ckpt, cache)
     print(f"depth scale of 16-bit depth: {scale or ros_bags.DEFAULT_MM:g} m per unit ("
           + ("from --depth_scale" if scale else "REP 118 millimetres; pass --depth_scale "
              "if the driver differs") + "); 32FC1 depth is metres")
 
     def complete(rgbs, depths):
-        return completer(list(rgbs), list(depths), batch_size=args.batch_size,
-                         keep_measured=args.keep_measured)
+        return completer(list(rgbs), list(depths), batch_size=options.batch_size,
+                         keep_measured=options.keep_measured)
 
     try:
         summary = ros_bags.complete_bag(
-            complete, src, dst, color_topic=args.color_topic, depth_topic=args.depth_topic,
-            info_topic=args.info_topic, tolerance_s=args.tolerance, out_topic=args.out_topic,
-            out_encoding=args.out_encoding, copy_input=args.copy_input, depth_scale=scale,
-            batch_size=args.batch_size)
+            complete, src, dst, color_topic=options.color_topic,
+            depth_topic=options.depth_topic, info_topic=options.info_topic,
+            tolerance_s=options.tolerance, out_topic=options.out_topic,
+            out_encoding=options.out_encoding, copy_input=options.copy_input,
+            depth_scale=scale, batch_size=options.batch_size)
     except ros_bags.BagError as e:
         raise InputError(str(e)) from None
     if summary.missing_pixels:
@@ -424,68 +581,11 @@ def run_bag(args: argparse.Namespace, cache) -> None:
           f"({summary.frames_per_second:.2f} frames/s)")
 
 
-def run(args: argparse.Namespace) -> None:
-    """Validates every input, then completes and writes every frame (InputError on bad input)."""
-    check_backend(args)
-    cache = None
-    if args.backend == "jax":
-        cache = compile_cache.enable(compile_cache.resolve_dir(args.compile_cache))
-    if args.bag is not None:
-        run_bag(args, cache)
-        return
-    completer = None
-    if args.backend == "jax":  # only the config: inputs are checked before the weights load
-        data = completer_options(checkpoints.load_config(args.ckpt, args.step), args.ckpt)
-        depth_range = (data["depth_min"], data["depth_max"])
-    else:  # the range is in the exported file
-        completer = load_completer(args)
-        depth_range = completer.depth_range
-    cam = parse_camera(args.intrinsics) if args.intrinsics else None
-    depth_scale, source = _scale_source(args, cam)
-    preview_range = _preview_range(args.preview_range)
-    clip = _clip(args.clip)
-    k = cam.k if cam is not None else None
-    color_order = "bgr" if args.bgr else "rgb"
-    jobs = plan_jobs(args.rgb, args.depth, args.out, args.mask)
-    check_outputs(jobs, k is not None)
-    for job in jobs:  # every frame is read and checked before anything is written
-        frame = load_frame(job, depth_scale, depth_range, color_order)
-        if k is not None:
-            check_intrinsics(k, frame.hw, str(job.rgb))
-
-    if completer is None:
-        completer = load_completer(args)
-    jobs[0].out.parent.mkdir(parents=True, exist_ok=True)
-    _warm(completer, args, cache)
-    said: set = set()
-    # (no bar over the checks above: wrong input must end with its one error line alone)
-    with progress.bar(total=len(jobs), desc="predict", unit="frame",
-                      quiet=True if len(jobs) == 1 else None) as bar:
-        for start in range(0, len(jobs), args.batch_size):
-            chunk = jobs[start:start + args.batch_size]
-            frames = [load_frame(job, depth_scale, depth_range, color_order) for job in chunk]
-            predictions = completer.predict_frames(frames, args.batch_size)
-            for job, frame, p in zip(chunk, frames, predictions):
-                _say_scale(frame, source, said)
-                if frame.nonfinite:
-                    print(f"{job.depth}: {frame.nonfinite} NaN/inf pixels read as missing depth")
-                depth = completer.finish(frame, p, args.keep_measured)
-                cloud = None
-                if k is not None:
-                    cloud = camera.point_cloud(
-                        completer.finish(frame, p, args.keep_measured, args.ply_upsampling),
-                        frame.rgb, k, clip)
-                write_outputs(job, frame, depth, preview_range, cloud)
-                bar.write(f"{job.out}  ({hw_text(frame.hw)}, completed depth "
-                          f"{float(depth.min()):.3f}-{float(depth.max()):.3f} m)")
-                bar.update(1)
-
-
 def _main(argv: Sequence[str] | None) -> None:
-    args = parse_args(argv)
+    options = parse_options(argv)
     host_memory.retain_freed_memory()
-    with progress.quiet_if(args.quiet):
-        run(args)
+    with progress.quiet_if(options.quiet):
+        run(options)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
