@@ -81,3 +81,32 @@ def test_every_command_reports_wrong_use_the_same_way(command, tmp_path):
     lines = proc.stderr.splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: "), proc.stderr
     assert "Traceback" not in proc.stderr and not any(tmp_path.iterdir())
+
+
+def test_every_command_help_exits_0_and_names_its_flags(tmp_path):
+    # absl's --help exits with 1 (read as a failure by scripts and CI); ours exit 0, like
+    # argparse's. One subprocess per command, in turn: each --help parses flags only.
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env.pop(cli.DEBUG_ENV, None)
+    commands = {
+        ("train.py", "--help"): ["--config", "--workdir", "--max_steps"],
+        ("train.py", "--helpfull"): ["--config", "--workdir", "--helpfull"],
+        ("evaluate.py", "--help"): ["--ckpt", "--config", "--split", "--protocol", "--out"],
+        ("evaluate.py", "--helpfull"): ["--ckpt", "--split", "--helpfull"],
+        ("-m", "tdcnet_jax.predict", "--help"): ["--ckpt", "--rgb", "--depth", "--bag",
+                                                 "--out", "--backend"],
+        ("-m", "tdcnet_jax.convert", "--help"): ["--torch", "--out"],
+        ("-m", "tdcnet_jax.data.prepare", "--help"): ["--dataset", "--data_dir",
+                                                      "--manual_dir"],
+        ("-m", "tdcnet_jax.export", "--help"): ["--ckpt", "--out", "--image_size"],
+    }
+    for command, flags in commands.items():
+        args = [str(REPO_ROOT / command[0]), *command[1:]] if command[0].endswith(".py") \
+            else list(command)
+        proc = subprocess.run([sys.executable, *args], cwd=tmp_path, env=env,
+                              capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, (command, proc.returncode, proc.stderr[-2000:])
+        missing = [flag for flag in flags if flag not in proc.stdout]
+        assert not missing, (command, missing, proc.stdout[-2000:])
+    assert not any(tmp_path.iterdir())

@@ -10,7 +10,8 @@ A command routes through it in one of three ways:
 - ``run_main(main_fn, argv, expected=(SomeError, ...))``: calls ``main_fn(argv)`` and turns
   ``UserError`` (and the listed error types) into the one line; returns the exit status.
 - ``fail(message)`` / ``raise UsageError(message)`` inside a command: wrong use found by hand.
-- ``ArgumentParser`` (argparse) and ``parse_flags`` (absl): flag errors in the same format.
+- ``ArgumentParser`` (argparse) and ``parse_flags`` (absl): flag errors in the same format;
+  ``--help`` exits with status 0 in both (absl's own help flags exit with 1).
 
 The errors themselves (``UserError``, ``UsageError``) live in ``tdcnet_jax.errors``, below every
 layer, so that the library raises them without knowing the commands; the output-folder check is
@@ -92,9 +93,11 @@ class ArgumentParser(argparse.ArgumentParser):
 def parse_flags(argv: list[str]) -> list[str]:
     """absl flag parsing with one-line errors (absl would print the whole usage); a
     ``--config.<field>=...`` override of a field the config lacks is named with
-    ml_collections' "Did you mean ..." suggestion (``flag_error_line``)."""
+    ml_collections' "Did you mean ..." suggestion (``flag_error_line``). ``--help`` and the
+    other help flags print absl's help and exit 0 (``help_flags_exit_zero``)."""
     from absl import flags  # noqa: PLC0415 (absl only for the absl commands)
 
+    help_flags_exit_zero()
     try:
         return flags.FLAGS(argv)
     except flags.Error as e:
@@ -105,6 +108,43 @@ def parse_flags(argv: list[str]) -> list[str]:
         if debug():
             raise
         fail(flag_error_line(e, argv))
+
+
+HELP_FLAGS = ("help", "helpshort", "helpfull", "helpxml")
+
+
+def help_flags_exit_zero() -> None:
+    """absl's help flags (``--help``/``-?``, ``--helpshort``, ``--helpfull``, ``--helpxml``),
+    with the same help, exiting with status 0 as argparse's ``--help`` does (absl exits with 1,
+    which reads as a failure). Idempotent; ``app.run`` keeps flags already defined."""
+    from absl import app, flags  # noqa: PLC0415
+
+    app.define_help_flags()  # absl's own, replaced below
+    for name in HELP_FLAGS:
+        flag = flags.FLAGS[name]
+        if getattr(flag, "exits_zero", False):
+            continue
+        for key in (name, flag.short_name):
+            if key and key in flags.FLAGS:
+                delattr(flags.FLAGS, key)
+        # registered for absl.app, so that --helpfull lists them where absl does
+        flags.DEFINE_flag(_exiting_zero(type(flag))(), module_name=app.__name__)
+
+
+def _exiting_zero(help_flag: type) -> type:
+    """``help_flag`` (an absl help flag class) whose ``parse`` exits 0 after absl's help."""
+
+    class ExitsZero(help_flag):
+        exits_zero = True
+
+        def parse(self, arg) -> None:
+            try:
+                super().parse(arg)  # prints the help, then exits with 1
+            except SystemExit:
+                sys.exit(0)
+
+    ExitsZero.__name__ = ExitsZero.__qualname__ = help_flag.__name__
+    return ExitsZero
 
 
 def flag_error_line(error: BaseException, argv: Sequence[str] = ()) -> str:
