@@ -18,7 +18,6 @@ The full-size model on the same data: ``--config.model=...`` fields back to conf
 from tdcnet_jax.configs import default
 from tdcnet_jax.errors import UserError
 
-
 # Variants: field overrides applied after the main job's settings (``get_config(variant)``).
 VARIANTS = {
     "": {},

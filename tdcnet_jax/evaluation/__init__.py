@@ -10,61 +10,65 @@ and the outputs a person looks at.
     set_outputs  per set: per-image CSV, pictures, histogram; report.html
     per_image, report, visualize   the pieces set_outputs draws on
 
-The public names are re-exported here (``evaluation.Evaluator``, ``evaluation.format_table``).
+The public names are re-exported here (``evaluation.Evaluator``, ``evaluation.format_table``),
+loaded on first use: importing one submodule (``visualize`` for predict's previews) loads
+neither the data pipeline nor TFDS.
 
 Every method is scored with ``metrics.per_image_metrics`` (docs/protocol.md section 4: per image,
 then averaged uniformly over the images; ``valid=False`` padding left out), one image at a time
 and summed in float64, so the numbers are the same for any batch size.
 """
 
-from tdcnet_jax.evaluation.evaluator import (
-    SELECTION_METRIC,
-    VALIDATION,
-    Evaluator,
-    make_test_loaders,
-    scalars,
-)
-from tdcnet_jax.evaluation.results import (
-    META,
-    NUM_IMAGES,
-    RESULTS,
-    RESULTS_FILE,
-    TABLE_COLUMNS,
-    format_table,
-    read_results,
-    results_dict,
-    sets_of,
-    write_results,
-)
-from tdcnet_jax.evaluation.run import (
-    BASELINES,
-    DEFAULT_EVAL_BATCH,
-    EvalSettings,
-    EvaluationError,
-    EvaluationRun,
-    check_out_dir,
-    default_out_dir,
-    evaluate_checkpoint,
-    run_and_write,
-    test_evaluator,
-    write_evaluation,
-)
-from tdcnet_jax.evaluation.scoring import (
-    INPAINT_RADIUS,
-    METHOD_LABELS,
-    METHODS,
-    evaluate,
-    inpaint_batch,
-    inpaint_depth,
-)
-from tdcnet_jax.evaluation.set_outputs import ERROR_MAX, PICTURES_FOLDER
+from __future__ import annotations
 
-__all__ = [
-    "BASELINES", "DEFAULT_EVAL_BATCH", "ERROR_MAX", "INPAINT_RADIUS", "META", "METHODS",
-    "METHOD_LABELS", "NUM_IMAGES", "PICTURES_FOLDER", "RESULTS", "RESULTS_FILE",
-    "SELECTION_METRIC", "TABLE_COLUMNS", "VALIDATION", "EvalSettings", "EvaluationError",
-    "EvaluationRun", "Evaluator", "check_out_dir", "default_out_dir", "evaluate",
-    "evaluate_checkpoint", "format_table", "inpaint_batch", "inpaint_depth",
-    "make_test_loaders", "read_results", "results_dict", "run_and_write", "scalars", "sets_of",
-    "test_evaluator", "write_evaluation", "write_results",
-]
+import importlib
+
+_EXPORTS = {
+    "BASELINES": "run",
+    "DEFAULT_EVAL_BATCH": "run",
+    "ERROR_MAX": "set_outputs",
+    "EvalSettings": "run",
+    "EvaluationError": "run",
+    "EvaluationRun": "run",
+    "Evaluator": "evaluator",
+    "INPAINT_RADIUS": "scoring",
+    "META": "results",
+    "METHODS": "scoring",
+    "METHOD_LABELS": "scoring",
+    "NUM_IMAGES": "results",
+    "PICTURES_FOLDER": "set_outputs",
+    "RESULTS": "results",
+    "RESULTS_FILE": "results",
+    "SELECTION_METRIC": "evaluator",
+    "TABLE_COLUMNS": "results",
+    "VALIDATION": "evaluator",
+    "check_out_dir": "run",
+    "default_out_dir": "run",
+    "evaluate": "scoring",
+    "evaluate_checkpoint": "run",
+    "format_table": "results",
+    "inpaint_batch": "scoring",
+    "inpaint_depth": "scoring",
+    "make_test_loaders": "evaluator",
+    "read_results": "results",
+    "results_dict": "results",
+    "run_and_write": "run",
+    "scalars": "evaluator",
+    "sets_of": "results",
+    "test_evaluator": "run",
+    "write_evaluation": "run",
+    "write_results": "results",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -3,7 +3,7 @@
 Why: XLA:CPU hands every convolution, dot and reduction to YNNPACK by default. For this model's
 convolutions YNNPACK is the slower library, the kernel gradient most of all; XLA's own (Eigen)
 convolutions are faster (``benchmarks/train_step.py --xla_cpu_fusions xla_default`` measures the
-full step both ways; the README's "Speed on CPU" has the figures).
+full step both ways; docs/performance.md has the figures).
 
 So on CPU the library fusions are chosen explicitly (``CPU_LIBRARY_FUSIONS``), without
 convolutions. That also avoids an accuracy loss: with YNNPACK taking both the convolutions and the
@@ -23,8 +23,8 @@ transposed copies of activations alive from the forward pass on, and with
 ``config.model.remat`` it hoists every block's recomputation to the start of the backward pass,
 where all of them are alive at once and rematerialisation saves nothing. On this model's train
 step the memory-optimized one gives a much smaller peak for a step about 2 % slower
-(``benchmarks/train_step.py --cpu_train_schedule default`` compares; the README's "Speed on
-CPU" has the figures). The forward keeps XLA's scheduler: it holds few activations.
+(``benchmarks/train_step.py --cpu_train_schedule default`` compares; docs/performance.md has
+the figures). The forward keeps XLA's scheduler: it holds few activations.
 """
 
 from __future__ import annotations

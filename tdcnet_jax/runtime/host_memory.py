@@ -6,7 +6,7 @@ Why: an XLA:CPU executable takes its whole scratch space (gigabytes for the offi
 train step) from ``malloc`` on every run and frees it at the end. glibc serves a request that
 large with a fresh ``mmap`` and returns it with ``munmap``, so every step page-faults and the
 kernel zeroes all of it again (``benchmarks/train_step.py --jax_malloc default`` measures the
-difference; the README's "Speed on CPU" has the figures). With the settings below the scratch
+difference; docs/performance.md has the figures). With the settings below the scratch
 space is carved from the heap once and reused by every later step.
 
 What it changes, for the whole process:
