@@ -14,8 +14,10 @@ import pytest
 import tensorflow_datasets as tfds
 from conftest import run_python
 
+from tdcnet_jax.commands import prepare as prepare_command
 from tdcnet_jax.data import files, layouts, prepare
 from tdcnet_jax.data import preprocess as pp
+from tdcnet_jax.errors import one_line
 
 H, W = 12, 16
 K_D435 = np.array([[9.1, 0, 8.0], [0, 9.2, 6.0], [0, 0, 1]])
@@ -137,6 +139,29 @@ def test_transcg_missing_folder(tmp_path):
         prepare.prepare("transcg", manual_dir=src, data_dir=tmp_path / "o")
 
 
+def test_transcg_partial_download_names_every_missing_scene(tmp_path, capsys):
+    """A download without scene2 (train) and scene3 (test): one line names both; with scene3
+    alone missing, splits=["train"] prepares train and says test was skipped."""
+    src = tmp_path / "partial"
+    write_transcg(src)
+    shutil.rmtree(src / "scene2")
+    shutil.rmtree(src / "scene3")
+    with pytest.raises(files.DatasetNotFoundError) as e:
+        prepare.prepare("transcg", manual_dir=src, data_dir=tmp_path / "o")
+    line = one_line(e.value)
+    assert (f"under {src} is incomplete; missing {os.path.join('scene2', 'metadata.json')}, "
+            f"{os.path.join('scene3', 'metadata.json')} (splits train, test)") in line, line
+    write_transcg(src)
+    shutil.rmtree(src / "scene3")
+    capsys.readouterr()
+    prepare.prepare("transcg", manual_dir=src, data_dir=tmp_path / "o", config="native",
+                    splits=["train"])
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert last == (f"transcg/native: wrote {{'train': 4}} to "
+                    f"{tmp_path / 'o' / 'transcg' / 'native' / '1.0.0'}; skipped test (not asked)")
+    assert len(tfds.data_source("transcg/native", split="train", data_dir=tmp_path / "o")) == 4
+
+
 def test_transcg_corrupt_png_and_wrong_unit(tmp_path):
     src = tmp_path / "src"
     write_transcg(src)
@@ -186,7 +211,7 @@ def test_cli_prepares_and_reads_without_tensorflow(tmp_path):
     write_transcg(src)
     run_python(f"""
         import sys
-        from tdcnet_jax.data import prepare
+        from tdcnet_jax.commands import prepare
         prepare.main(["--dataset", "transcg", "--manual_dir", {str(src)!r},
                       "--data_dir", {str(tmp_path / 'tfds')!r}, "--config", "native"])
         import tensorflow_datasets as tfds
@@ -205,12 +230,12 @@ def test_cli_dispatches_synthetic(monkeypatch, tmp_path):
 
     monkeypatch.setitem(sys.modules, "tdcnet_jax.data.synthetic", fake)
     monkeypatch.setattr(tdcnet_jax.data, "synthetic", fake, raising=False)
-    prepare.main(["--dataset", "synthetic", "--data_dir", str(tmp_path), "--num_scenes", "3",
-                  "--seed", "7"])
-    prepare.main(["--dataset", "synthetic", "--data_dir", str(tmp_path)])
+    prepare_command.main(["--dataset", "synthetic", "--data_dir", str(tmp_path),
+                          "--num_scenes", "3", "--seed", "7"])
+    prepare_command.main(["--dataset", "synthetic", "--data_dir", str(tmp_path)])
     assert calls == [(str(tmp_path), {"num_scenes": 3, "seed": 7}), (str(tmp_path), {})]
     with pytest.raises(SystemExit):
-        prepare.main(["--dataset", "transcg", "--data_dir", str(tmp_path)])  # no manual_dir
+        prepare_command.main(["--dataset", "transcg", "--data_dir", str(tmp_path)])  # no manual
 
 
 # -------------------------------------------------------------------------------- ClearGrasp
@@ -308,6 +333,46 @@ def test_cleargrasp_missing_and_wrong_unit(tmp_path):
     with pytest.raises(files.DepthUnitError, match="millimetres") as e:
         prepare.prepare("cleargrasp", manual_dir=src, data_dir=tmp_path / "o2")
     assert str(mm) in str(e.value)
+
+
+def test_cleargrasp_partial_download_and_splits_from_the_command(tmp_path, capsys):
+    """The test-val download without synthetic-val and real-test: the command names both in
+    its one error line and which splits are complete; --splits real_val prepares that one."""
+    src, dst = tmp_path / "src", tmp_path / "tfds"
+    write_cleargrasp(src)
+    shutil.rmtree(src / "cleargrasp-dataset-test-val/synthetic-val")
+    shutil.rmtree(src / "cleargrasp-dataset-test-val/real-test")
+    base = ["--dataset", "cleargrasp", "--manual_dir", str(src), "--data_dir", str(dst),
+            "--config", "native"]
+    assert prepare_command.main(base) == 2
+    err = capsys.readouterr().err
+    tv = "cleargrasp-dataset-test-val"
+    assert err == (f"error: ClearGrasp: the download under {src} is incomplete; missing "
+                   f"{os.path.join(tv, 'synthetic-val')}, {os.path.join(tv, 'real-test')} "
+                   f"(splits synthetic_val, real_test; prepare the complete splits alone with "
+                   f"--splits synthetic_train,synthetic_test,real_val) Download ClearGrasp from "
+                   f"https://sites.google.com/view/cleargrasp/data and extract it so that:\n")
+    assert not dst.exists() or not any(dst.rglob("*.array_record*"))
+    assert prepare_command.main(base + ["--splits", "real_val,real_tset"]) == 2
+    assert capsys.readouterr().err == (
+        "error: splits real_tset: cleargrasp has no such split; its splits are synthetic_train, "
+        "synthetic_val, synthetic_test, real_val, real_test\n")
+    assert prepare_command.main(base + ["--splits", "real_val,real_test"]) == 2
+    assert f"missing {os.path.join(tv, 'real-test')} (split real_test;" in \
+        capsys.readouterr().err
+    assert prepare_command.main(base + ["--splits", "real_val"]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]  # after TFDS's own lines
+    assert last == (f"cleargrasp/native: wrote {{'real_val': 1}} to "
+                    f"{dst / 'cleargrasp' / 'native' / '1.0.0'}; skipped synthetic_train, "
+                    f"synthetic_val, synthetic_test, real_test (not asked)")
+    real_val = tfds.data_source("cleargrasp/native", split="real_val", data_dir=dst)
+    assert len(real_val) == 1 and real_val[0]["camera"] == b"d435"
+    np.testing.assert_allclose(real_val[0]["intrinsics_native"],
+                               [[10.5, 0, 7.9], [0, 10.7, 6.1], [0, 0, 1]], rtol=1e-6)
+    # prepared with real_val only: asking for another split says how to get it
+    with pytest.raises(prepare.PreparationError, match="with splits real_val, without real_test"):
+        prepare.prepare("cleargrasp", manual_dir=src, data_dir=dst, config="native",
+                        splits=["real_test"])
 
 
 # -------------------------------------------------------------------------------- Omniverse

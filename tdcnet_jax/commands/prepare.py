@@ -1,11 +1,12 @@
 """``python -m tdcnet_jax.data.prepare`` (``tdcnet-prepare``): one dataset as TFDS ArrayRecords.
 
     python -m tdcnet_jax.data.prepare --dataset transcg --manual_dir ~/data/transcg \\
-        --data_dir ~/tensorflow_datasets [--config resized|native|all]
+        --data_dir ~/tensorflow_datasets [--config resized|native|all] [--splits train,test]
     python -m tdcnet_jax.data.prepare --dataset synthetic --data_dir DST [--num_scenes N --seed S]
 
 The work is ``tdcnet_jax.data.prepare``. Bad input ends with one ``error:`` line and exit status
-2, before anything is read or written.
+2, before anything is read or written. ``--splits`` (comma-separated split names of the dataset)
+prepares only those, e.g. the complete ones of a partial download.
 """
 
 from __future__ import annotations
@@ -26,6 +27,9 @@ def _prepare(argv: list[str] | None) -> None:
     parser.add_argument("--manual_dir", help="the extracted download (real datasets)")
     parser.add_argument("--config", default=CONFIG_RESIZED, choices=CONFIG_CHOICES,
                         help="store the 240x320 resize, the native resolution, or both")
+    parser.add_argument("--splits", default=None,
+                        help="comma-separated splits to prepare (default: all), e.g. real_val; "
+                             "the others are skipped")
     parser.add_argument("--num_threads", type=int, default=None,
                         help="decoding threads (default: min(8, CPUs))")
     parser.add_argument("--num_scenes", type=int, default=None, help="synthetic only")
@@ -38,6 +42,9 @@ def _prepare(argv: list[str] | None) -> None:
     logging.getLogger("absl").setLevel(logging.ERROR)
     cli.check_output_folder(args.data_dir, "--data_dir")  # before any reading or generating
     if args.dataset == "synthetic":
+        if args.splits is not None:
+            parser.error("--splits applies to the real datasets only (synthetic is generated "
+                         "whole)")
         from tdcnet_jax.data import synthetic  # noqa: PLC0415 (only this dataset needs it)
 
         for flag, value, low in (("--num_scenes", args.num_scenes, 1), ("--seed", args.seed, 0)):
@@ -54,12 +61,14 @@ def _prepare(argv: list[str] | None) -> None:
         parser.error("--num_scenes, --seed and --sensors apply to --dataset synthetic only")
     if not args.manual_dir:
         parser.error(f"--manual_dir (the extracted {args.dataset} download) is required")
+    splits = None if args.splits is None else args.splits.split(",")
     prepare(args.dataset, manual_dir=args.manual_dir, data_dir=args.data_dir,
-            config=args.config, num_threads=args.num_threads)
+            config=args.config, num_threads=args.num_threads, splits=splits)
 
 
 def main(argv: list[str] | None = None) -> int:
-    """The CLI; bad input ends with one ``error:`` line and status 2 (``tdcnet_jax.commands.cli``)."""
+    """The CLI; bad input ends with one ``error:`` line and status 2
+    (``tdcnet_jax.commands.cli``)."""
     return cli.run_main(_prepare, argv)
 
 

@@ -31,7 +31,7 @@ import dataclasses
 import inspect
 import os
 import pathlib
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any
 
 os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
@@ -115,7 +115,12 @@ class DepthDatasetBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=Tru
     ``load_example``.
 
     Class attributes a subclass may change: DATASET (readable name), HOMEPAGE, DOWNLOAD_URL,
-    LAYOUT (the expected folder tree, for error messages), SPLITS, PLAUSIBLE_MEDIAN_DEPTH_M.
+    LAYOUT (the expected folder tree, for error messages), SPLITS, OPTIONAL_SPLITS,
+    PLAUSIBLE_MEDIAN_DEPTH_M.
+
+    Splits: ``splits=`` (a subset of SPLITS) makes the builder read and write only those; by
+    default every split with samples is written. A download that lacks what a split needs
+    (``missing_by_split``) is refused naming all of it, unless the split is left out or optional.
     """
 
     VERSION = tfds.core.Version("1.0.0")
@@ -128,6 +133,8 @@ class DepthDatasetBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=Tru
     LAYOUT = ""
     CITATION = ""
     SPLITS: tuple[str, ...] = ()
+    # Splits whose folders a complete download may lack (they are then not written).
+    OPTIONAL_SPLITS: tuple[str, ...] = ()
     # The median valid GT depth of any real frame of the dataset lies in this range (metres).
     PLAUSIBLE_MEDIAN_DEPTH_M = (0.1, 5.0)
 
@@ -138,9 +145,10 @@ class DepthDatasetBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=Tru
         return epath.Path(inspect.getfile(cls))
 
     def __init__(self, *, num_threads: int | None = None, file_format: str = "array_record",
-                 **kwargs: Any):
+                 splits: Sequence[str] | None = None, **kwargs: Any):
         super().__init__(file_format=file_format, **kwargs)
         self._num_threads = int(num_threads or min(8, os.cpu_count() or 1))
+        self.splits = None if splits is None else tuple(splits)
 
     @classmethod
     def manual_instructions(cls) -> str:
@@ -170,12 +178,48 @@ class DepthDatasetBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=Tru
     @classmethod
     @abc.abstractmethod
     def check_layout(cls, root: pathlib.Path) -> None:
-        """Raises files.DatasetNotFoundError naming what is missing under ``root``."""
+        """Raises files.DatasetNotFoundError naming what every split needs and ``root`` lacks."""
+
+    @classmethod
+    def missing_by_split(cls, root: pathlib.Path) -> dict[str, list[pathlib.Path]]:
+        """{split: the folders and files it needs that ``root`` lacks}, for the splits that lack
+        something; {} where the splits share what check_layout checks."""
+        return {}
 
     @classmethod
     @abc.abstractmethod
-    def list_samples(cls, root: pathlib.Path) -> dict[str, list]:
-        """{split: [item]} in the official order; items are whatever ``load_example`` takes."""
+    def list_samples(cls, root: pathlib.Path,
+                     splits: Sequence[str] | None = None) -> dict[str, list]:
+        """{split: [item]} in the official order; items are whatever ``load_example`` takes.
+        ``splits``: list at least these (None: all); the others need not be read."""
+
+    # -- which splits to prepare
+
+    @classmethod
+    def check_splits(cls, root: pathlib.Path, splits: Sequence[str] | None = None) -> None:
+        """check_layout, then files.DatasetNotFoundError naming everything that ``splits``
+        (None: every split but the optional ones) need and ``root`` lacks, in one message."""
+        root = pathlib.Path(root)
+        cls.check_layout(root)
+        lacking = cls.missing_by_split(root)
+        wanted = (list(splits) if splits is not None else
+                  [s for s in cls.SPLITS if s not in cls.OPTIONAL_SPLITS])
+        bad = [s for s in wanted if lacking.get(s)]
+        if not bad:
+            return
+        complete = [s for s in cls.SPLITS if not lacking.get(s)]
+        note = f"split{'s' if len(bad) > 1 else ''} {', '.join(bad)}"
+        if complete:
+            note += (f"; prepare the complete split{'s' if len(complete) > 1 else ''} alone "
+                     f"with --splits {','.join(complete)}")
+        raise cls.missing_error(root, [p for s in bad for p in lacking[s]], note)
+
+    @classmethod
+    def missing_error(cls, root: pathlib.Path, missing: Sequence[os.PathLike | str],
+                      note: str = "") -> files.DatasetNotFoundError:
+        """The error naming ``missing`` (and ``note``) in its first line, then the download."""
+        return files.DatasetNotFoundError(files.missing_message(
+            cls.DATASET, missing, root, cls.DOWNLOAD_URL, cls.LAYOUT, note))
 
     @abc.abstractmethod
     def load_example(self, root: pathlib.Path, item: Any) -> tuple[str, dict]:
@@ -185,11 +229,12 @@ class DepthDatasetBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=Tru
 
     def _split_generators(self, dl_manager: tfds.download.DownloadManager):
         root = pathlib.Path(os.fspath(dl_manager.manual_dir))
-        self.check_layout(root)
-        samples = self.list_samples(root)
-        # TFDS cannot write an empty split; a small dataset may simply not have one.
-        return {split: self._generate_examples(root, items)
-                for split, items in samples.items() if items}
+        self.check_splits(root, self.splits)
+        samples = self.list_samples(root, self.splits)
+        # TFDS writes the splits returned here. It cannot write an empty split; a small dataset
+        # may simply not have one.
+        return {split: self._generate_examples(root, items) for split, items in samples.items()
+                if items and (self.splits is None or split in self.splits)}
 
     def _generate_examples(self, root: pathlib.Path, items: list):
         yield from ordered_map(lambda item: self.load_example(root, item), items,

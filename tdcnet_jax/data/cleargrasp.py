@@ -12,7 +12,9 @@ ones, hence the paper's columns in brackets):
 | real_test | cleargrasp-dataset-test-val/real-test/{d415,d435}/ | Real-novel |
 
 The test-val folders are required; ``cleargrasp-dataset-train`` is optional (it is a separate,
-large download), and without it ``synthetic_train`` is not written. Scenes are taken in sorted
+large download), and without it ``synthetic_train`` is not written. A download without some
+test-val folders is refused naming all of them; ``splits=`` (``--splits``) prepares the present
+ones alone. Scenes are taken in sorted
 order (the official code takes ``os.listdir`` order, which depends on the file system), frames
 in sorted order within a scene or camera folder.
 
@@ -27,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import pathlib
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -92,27 +95,35 @@ class ClearGrasp(builder.DepthDatasetBuilder):
       NNNNNNNNN-transparent-rgb-img.jpg, -transparent-depth-img.exr, -opaque-depth-img.exr,
       -mask.png, and camera_intrinsics.yaml (fx, fy, cx, cy) per camera folder"""
     SPLITS = tuple(SYNTHETIC_SPLITS) + tuple(REAL_SPLITS)
+    OPTIONAL_SPLITS = ("synthetic_train",)
 
     @classmethod
     def check_layout(cls, root: pathlib.Path) -> None:
-        root = pathlib.Path(root)
-        missing = [root / folder for split, folder in SYNTHETIC_SPLITS.items()
-                   if split != "synthetic_train" and not (root / folder).is_dir()]
-        for folder, cameras in REAL_SPLITS.values():
-            present = [c for c in cameras if (root / folder / c).is_dir()]
-            if not present:
-                missing.append(root / folder / cameras[-1])
-            missing += [root / folder / c / "camera_intrinsics.yaml" for c in present
-                        if not (root / folder / c / "camera_intrinsics.yaml").is_file()]
-        if missing:
-            raise files.DatasetNotFoundError(
-                files.missing_message(cls.DATASET, missing, root, cls.DOWNLOAD_URL, cls.LAYOUT))
+        """Nothing beyond each split's folders (``missing_by_split``)."""
 
     @classmethod
-    def list_samples(cls, root: pathlib.Path) -> dict[str, list[Frame]]:
+    def missing_by_split(cls, root: pathlib.Path) -> dict[str, list[pathlib.Path]]:
+        root = pathlib.Path(root)
+        missing = {split: [root / folder] for split, folder in SYNTHETIC_SPLITS.items()
+                   if not (root / folder).is_dir()}
+        for split, (folder, cameras) in REAL_SPLITS.items():
+            present = [c for c in cameras if (root / folder / c).is_dir()]
+            lack = [] if present else [root / folder / cameras[-1] if (root / folder).is_dir()
+                                       else root / folder]
+            lack += [root / folder / c / "camera_intrinsics.yaml" for c in present
+                     if not (root / folder / c / "camera_intrinsics.yaml").is_file()]
+            if lack:
+                missing[split] = lack
+        return missing
+
+    @classmethod
+    def list_samples(cls, root: pathlib.Path,
+                     splits: Sequence[str] | None = None) -> dict[str, list[Frame]]:
         root = pathlib.Path(root)
         samples: dict[str, list[Frame]] = {}
         for split, folder in SYNTHETIC_SPLITS.items():
+            if splits is not None and split not in splits:
+                continue
             frames = []
             base = root / folder
             scenes = sorted(p for p in base.iterdir() if p.is_dir()) if base.is_dir() else []
@@ -122,6 +133,8 @@ class ClearGrasp(builder.DepthDatasetBuilder):
                                         rgb.name[: -len("-rgb.jpg")], scene.name, "synthetic"))
             samples[split] = frames
         for split, (folder, cameras) in REAL_SPLITS.items():
+            if splits is not None and split not in splits:
+                continue
             frames = []
             for camera in cameras:
                 base = root / folder / camera

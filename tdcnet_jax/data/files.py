@@ -39,12 +39,21 @@ class DepthUnitError(UserError):
     """Depth values are plainly not in the unit the dataset's layout prescribes."""
 
 
+def _under(path: PathLike, root: PathLike) -> str:
+    try:
+        return os.fspath(pathlib.Path(path).relative_to(root))
+    except ValueError:
+        return os.fspath(path)
+
+
 def missing_message(dataset: str, missing: Sequence[PathLike], root: PathLike, url: str,
-                    layout: str) -> str:
-    """A DatasetNotFoundError text: what is missing, where it was looked for, where to get it."""
-    lines = [f"{dataset}: the download under {os.fspath(root)} is incomplete; missing:"]
-    lines += [f"  - {os.fspath(p)}" for p in missing]
-    lines += [f"Download {dataset} from {url} and extract it so that:", layout.rstrip()]
+                    layout: str, note: str = "") -> str:
+    """A DatasetNotFoundError text: its first line names everything missing (relative to
+    ``root``) and ``note``; then where to get the dataset and its layout."""
+    names = ", ".join(dict.fromkeys(_under(p, root) for p in missing))
+    first = f"{dataset}: the download under {os.fspath(root)} is incomplete; missing {names}"
+    lines = [first + (f" ({note})" if note else ""),
+             f"Download {dataset} from {url} and extract it so that:", layout.rstrip()]
     return "\n".join(lines)
 
 

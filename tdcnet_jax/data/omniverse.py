@@ -104,7 +104,8 @@ class OmniverseObject(builder.DepthDatasetBuilder):
                 cls.LAYOUT))
 
     @classmethod
-    def list_samples(cls, root: pathlib.Path) -> dict[str, list[Frame]]:
+    def list_samples(cls, root: pathlib.Path, splits=None) -> dict[str, list[Frame]]:
+        """Every split (they share one folder); the builder writes the asked ones."""
         paths = [Frame(str(p.relative_to(root))) for p in cls._h5_files(root)]
         cut = int(len(paths) * SPLIT_RATIO)
         return {"train": paths[:cut], "test": paths[cut:]}

@@ -94,7 +94,7 @@ def camera_file(root: pathlib.Path, scene: str) -> pathlib.Path:
             return present[0]
     raise files.DatasetNotFoundError(files.missing_message(
         NAME, [root / "camera.json", root / scene / "camera.json"], root,
-        "your own captures", LAYOUT) + "\n(one of the two camera files)")
+        "your own captures", LAYOUT, "one of the two camera files"))
 
 
 def read_camera(path: pathlib.Path) -> cam.Camera:
@@ -244,7 +244,8 @@ class RgbdFolder(builder.DepthDatasetBuilder):
                 f"{root}: no scene folders with an rgb/ folder inside; expected:\n{LAYOUT}")
 
     @classmethod
-    def list_samples(cls, root: pathlib.Path) -> dict[str, list[Frame]]:
+    def list_samples(cls, root: pathlib.Path, splits=None) -> dict[str, list[Frame]]:
+        """Every split (they share the scene folders); the builder writes the asked ones."""
         root = pathlib.Path(root)
         scenes = scenes_of(root)
         return {split: [f for scene in names for f in scene_frames(root, scene)]

@@ -9,13 +9,15 @@ To reuse this reader for another dataset in the TransCG layout, subclass it and 
 (and DATASET, DOWNLOAD_URL, LAYOUT, SPLITS, PLAUSIBLE_MEDIAN_DEPTH_M as needed). The reader
 accepts any number of scenes, splits without samples (they are not written), scenes without
 L515 or D435 perspectives, a ``metadata.json`` without the ``{split}_samples`` counts, and the
-pre-2022 intrinsics names (``camIntrinsics-D435.npy``).
+pre-2022 intrinsics names (``camIntrinsics-D435.npy``). A download without some scene folders
+is refused naming all of them; ``splits=`` (``--splits``) prepares the complete splits alone.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import pathlib
+from collections.abc import Sequence
 
 from tdcnet_jax.data import builder, files, layouts
 from tdcnet_jax.data.layouts import TRANSCG_CAMERA_FILES, TRANSCG_INTRINSICS_FOLDER
@@ -67,14 +69,11 @@ class TransCG(builder.DepthDatasetBuilder):
         return files.read_json(root / "metadata.json")
 
     @classmethod
-    def _scene_folders(cls, root: pathlib.Path) -> dict[str, list[str]]:
+    def _scene_folders(cls, root: pathlib.Path,
+                       splits: Sequence[str] | None = None) -> dict[str, list[str]]:
         meta = cls._metadata(root)
-        return {split: [f"scene{int(k)}" for k in meta.get(split, [])] for split in cls.SPLITS}
-
-    @classmethod
-    def _missing(cls, root: pathlib.Path, missing: list) -> files.DatasetNotFoundError:
-        return files.DatasetNotFoundError(
-            files.missing_message(cls.DATASET, missing, root, cls.DOWNLOAD_URL, cls.LAYOUT))
+        return {split: [f"scene{int(k)}" for k in meta.get(split, [])] for split in cls.SPLITS
+                if splits is None or split in splits}
 
     @classmethod
     def intrinsics_path(cls, root: pathlib.Path, camera: Camera) -> pathlib.Path:
@@ -82,25 +81,29 @@ class TransCG(builder.DepthDatasetBuilder):
         for path in candidates:
             if path.is_file():
                 return path
-        raise cls._missing(root, candidates[:1])
+        raise cls.missing_error(root, candidates[:1])
 
     @classmethod
     def check_layout(cls, root: pathlib.Path) -> None:
         root = pathlib.Path(root)
         if not (root / "metadata.json").is_file():
-            raise cls._missing(root, [root / "metadata.json"])
-        scenes = [s for split_scenes in cls._scene_folders(root).values() for s in split_scenes]
-        missing = [root / s / "metadata.json" for s in scenes
-                   if not (root / s / "metadata.json").is_file()]
-        if missing:
-            raise cls._missing(root, missing)
+            raise cls.missing_error(root, [root / "metadata.json"])
 
     @classmethod
-    def list_samples(cls, root: pathlib.Path) -> dict[str, list[Frame]]:
+    def missing_by_split(cls, root: pathlib.Path) -> dict[str, list[pathlib.Path]]:
+        root = pathlib.Path(root)
+        missing = {split: [root / s / "metadata.json" for s in scenes
+                           if not (root / s / "metadata.json").is_file()]
+                   for split, scenes in cls._scene_folders(root).items()}
+        return {split: paths for split, paths in missing.items() if paths}
+
+    @classmethod
+    def list_samples(cls, root: pathlib.Path,
+                     splits: Sequence[str] | None = None) -> dict[str, list[Frame]]:
         root = pathlib.Path(root)
         meta = cls._metadata(root)
         samples = {}
-        for split, scenes in cls._scene_folders(root).items():
+        for split, scenes in cls._scene_folders(root, splits).items():
             frames = []
             for scene in scenes:
                 scene_meta_path = root / scene / "metadata.json"

@@ -3,13 +3,14 @@ TFDS ArrayRecords. ``ensure_prepared`` / ``ensure_datasets`` prepare what a conf
 use; the command (``tdcnet_jax.commands.prepare``) prepares one dataset:
 
     python -m tdcnet_jax.data.prepare --dataset transcg --manual_dir ~/data/transcg \\
-        --data_dir ~/tensorflow_datasets [--config resized|native|all]
+        --data_dir ~/tensorflow_datasets [--config resized|native|all] [--splits train,test]
     python -m tdcnet_jax.data.prepare --dataset synthetic --data_dir DST [--num_scenes N --seed S]
 
 Datasets: the real ones of ``data.DATASETS`` (transcg, cleargrasp, omniverse_object), and
 synthetic (the built-in procedural scenes, ``tdcnet_jax.data.synthetic.prepare``). TFDS shows a
 progress bar per split; a dataset already prepared under data_dir is left as it is (nothing is
-read or written).
+read or written). A download that lacks some splits' folders is refused naming all of them;
+``splits`` prepares only the named splits (the others are skipped, and the line says which).
 """
 
 from __future__ import annotations
@@ -42,29 +43,67 @@ def _configs(config: str) -> list[str]:
     return [CONFIG_RESIZED, CONFIG_NATIVE] if config == "all" else [config]
 
 
+def check_split_names(cls: Any, dataset: str, splits: Sequence[str] | None
+                      ) -> tuple[str, ...] | None:
+    """``splits`` as a tuple of the builder's split names (None: all), or PreparationError."""
+    if splits is None:
+        return None
+    names = tuple(dict.fromkeys(s.strip() for s in splits if s.strip()))
+    unknown = [s for s in names if s not in cls.SPLITS]
+    if unknown or not names:
+        what = (f"splits {','.join(unknown)}: {dataset} has no such split" if unknown else
+                "splits: none given")
+        raise PreparationError(f"{what}; its splits are {', '.join(cls.SPLITS)}")
+    return names
+
+
+def _written(dataset: str, name: str, builder: Any, splits: tuple[str, ...] | None) -> str:
+    """The line that says which splits were written and which were skipped (and why)."""
+    counts = {k: v.num_examples for k, v in builder.info.splits.items()}
+    line = f"{dataset}/{name}: wrote {counts} to {builder.data_dir}"
+    rest = [s for s in type(builder).SPLITS if s not in counts]
+    not_asked = [s for s in rest if splits is not None and s not in splits]
+    empty = [s for s in rest if s not in not_asked]
+    skipped = [f"{', '.join(group)} ({why})" for group, why in
+               ((not_asked, "not asked"), (empty, "no samples in the download")) if group]
+    return line + (f"; skipped {'; '.join(skipped)}" if skipped else "")
+
+
 def prepare(dataset: str, *, manual_dir: str | os.PathLike, data_dir: str | os.PathLike,
-            config: str = CONFIG_RESIZED, num_threads: int | None = None) -> list[pathlib.Path]:
+            config: str = CONFIG_RESIZED, num_threads: int | None = None,
+            splits: Sequence[str] | None = None) -> list[pathlib.Path]:
     """Prepares ``dataset`` (each of ``config``'s builder configs); returns the dataset folders.
 
-    Raises files.DatasetNotFoundError (naming what is missing and where to download it) when
-    manual_dir lacks the layout; nothing is read when the data is already prepared.
+    splits: the builder's split names to prepare (None: every split with samples); the others
+    are skipped, also when their folders are missing. Raises files.DatasetNotFoundError (naming
+    everything missing and where to download it) when manual_dir lacks what the splits need,
+    PreparationError for an unknown split; nothing is read when the data is already prepared.
     """
     import tensorflow_datasets as tfds  # noqa: PLC0415
 
     cls = builder_class(dataset)
+    splits = check_split_names(cls, dataset, splits)
     data_dir = pathlib.Path(data_dir).expanduser()
     manual_dir = pathlib.Path(manual_dir).expanduser()
     prepared = []
     for name in _configs(config):
-        builder = cls(config=name, data_dir=os.fspath(data_dir), num_threads=num_threads)
+        builder = cls(config=name, data_dir=os.fspath(data_dir), num_threads=num_threads,
+                      splits=splits)
         if builder.is_prepared():
-            print(f"{dataset}/{name}: already prepared in {builder.data_dir}; nothing to do")
+            have = list(builder.info.splits)
+            lacking = [s for s in splits or () if s not in have]
+            if lacking:
+                raise PreparationError(
+                    f"{dataset}/{name}: prepared in {builder.data_dir} with splits "
+                    f"{', '.join(have)}, without {', '.join(lacking)}; delete that folder to "
+                    f"prepare it again with the splits you need")
+            print(f"{dataset}/{name}: already prepared in {builder.data_dir} (splits "
+                  f"{', '.join(have)}); nothing to do")
         else:
-            cls.check_layout(manual_dir)
+            cls.check_splits(manual_dir, splits)
             builder.download_and_prepare(
                 download_config=tfds.download.DownloadConfig(manual_dir=os.fspath(manual_dir)))
-            splits = {k: v.num_examples for k, v in builder.info.splits.items()}
-            print(f"{dataset}/{name}: wrote {splits} to {builder.data_dir}")
+            print(_written(dataset, name, builder, splits))
         prepared.append(pathlib.Path(builder.data_dir))
     return prepared
 

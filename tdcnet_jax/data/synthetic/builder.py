@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import pathlib
+from collections.abc import Sequence
 
 from tdcnet_jax.data import files, transcg
 from tdcnet_jax.data.synthetic import NAME
@@ -25,9 +26,11 @@ class SyntheticTransparent(transcg.TransCG):
     PLAUSIBLE_MEDIAN_DEPTH_M = (0.2, 3.0)
 
     @classmethod
-    def _missing(cls, root: pathlib.Path, missing: list) -> files.DatasetNotFoundError:
-        lines = [f"{NAME}: the generated scenes under {root} are incomplete; missing:"]
-        lines += [f"  - {os.fspath(p)}" for p in missing]
-        lines.append("Generate them with tdcnet_jax.data.synthetic.prepare(data_dir) or "
-                     "`python -m tdcnet_jax.data.prepare --dataset synthetic --data_dir DST`.")
-        return files.DatasetNotFoundError("\n".join(lines))
+    def missing_error(cls, root: pathlib.Path, missing: Sequence[os.PathLike | str],
+                      note: str = "") -> files.DatasetNotFoundError:
+        names = ", ".join(os.fspath(p) for p in missing)
+        return files.DatasetNotFoundError(
+            f"{NAME}: the generated scenes under {root} are incomplete; missing {names}"
+            + (f" ({note})" if note else "") + "\nGenerate them with "
+            "tdcnet_jax.data.synthetic.prepare(data_dir) or `python -m tdcnet_jax.data.prepare "
+            "--dataset synthetic --data_dir DST`.")
