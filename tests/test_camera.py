@@ -126,3 +126,74 @@ def test_point_cloud_pinhole_and_clip():
     np.testing.assert_array_equal(colors, [[10, 20, 30], [0, 0, 0]])
     clipped, _ = camera.point_cloud(depth, rgb, k, clip=(0.0, 1.0))
     np.testing.assert_allclose(clipped, [[-0.4, 0.1, 0.4]], rtol=1e-6)
+
+
+# --------------------------------------------------------- camera files as cameras write them
+
+# realsense-ros's camera_info of the D435 colour stream at 1280x720, as `rostopic echo -n 1`
+# writes it (ROS 1 CameraInfo keys), with the camera's model name beside it.
+D435_INFO_1280 = """\
+header: {seq: 0, frame_id: camera_color_optical_frame}
+camera_name: D435
+height: 720
+width: 1280
+distortion_model: plumb_bob
+D: [0.0, 0.0, 0.0, 0.0, 0.0]
+K: [910.5, 0.0, 641.0, 0.0, 908.25, 359.5, 0.0, 0.0, 1.0]
+R: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+P: [910.5, 0.0, 641.0, 0.0, 0.0, 908.25, 359.5, 0.0, 0.0, 0.0, 1.0, 0.0]
+"""
+
+
+def test_a_model_name_implies_the_scale_of_integer_depth_only(tmp_path):
+    (tmp_path / "info.yaml").write_text(D435_INFO_1280)
+    cam = camera.read_camera_file(tmp_path / "info.yaml")
+    assert cam.depth_scale is None and cam.model_scale == 0.001 and cam.name == "D435"
+    assert cam.scale_of(integer=True) == 0.001  # uint16 PNG: D435 millimetres
+    assert cam.scale_of(integer=False) is None  # float (EXR) depth: metres
+    assert "D435" in cam.scale_origin(True) and str(tmp_path / "info.yaml") in \
+        cam.scale_origin(True)
+    # pyrealsense2's device name; a stated scale (depth_units: RealSense's option) wins for all
+    named = camera.camera_from_mapping({"fx": 1, "fy": 1, "cx": 0, "cy": 0,
+                                        "name": "Intel RealSense D405"}, "cam.json")
+    assert named.model_scale == 0.0001 and named.scale_of(False) is None
+    stated = camera.camera_from_mapping({"fx": 1, "fy": 1, "cx": 0, "cy": 0, "name": "D435",
+                                         "depth_units": 0.00025}, "cam.json")
+    assert stated.scale_of(True) == stated.scale_of(False) == 0.00025
+    assert stated.scale_origin(False) == "depth_units in cam.json"
+    with pytest.raises(camera.CameraError, match="depth_scale 0.001 and depth_units 0.0001"):
+        camera.camera_from_mapping({"fx": 1, "fy": 1, "cx": 0, "cy": 0, "depth_scale": "d435",
+                                    "depth_units": 0.0001}, "cam.json")
+
+
+def test_a_calibration_at_another_size_of_the_same_aspect_is_scaled(tmp_path):
+    (tmp_path / "info.yaml").write_text(D435_INFO_1280)
+    (tmp_path / "cam.json").write_text(json.dumps(  # xres/yres, as some tools write the size
+        {"fx": 910.5, "fy": 908.25, "cx": 641.0, "cy": 359.5, "xres": 1280, "yres": 720}))
+    # 1280x720 -> 640x360 frames: every entry halves.
+    want = np.array([[455.25, 0, 320.5], [0, 454.125, 179.75], [0, 0, 1]])
+    for name in ("info.yaml", "cam.json"):
+        cam = camera.read_camera_file(tmp_path / name)
+        assert cam.size == (1280, 720)
+        k, note = camera.fit_intrinsics(cam, (360, 640), "rgb/0.png")
+        np.testing.assert_allclose(k, want, rtol=0, atol=1e-12)
+        assert note == (f"{tmp_path / name}: intrinsics for 1280x720 images scaled to the "
+                        f"640x360 frames (x0.5, y0.5): fx 455.25, fy 454.125, cx 320.5, "
+                        f"cy 179.75")
+        same, none = camera.fit_intrinsics(cam, (720, 1280), "rgb/0.png")
+        assert none is None and same is cam.k
+    # 1 % aspect tolerance: 1280x720 -> 854x480 (aspect 1.779 vs 1.778) is one stream.
+    cam = camera.read_camera_file(tmp_path / "cam.json")
+    k, _ = camera.fit_intrinsics(cam, (480, 854), "f")
+    np.testing.assert_allclose(np.diag(k)[:2], [910.5 * 854 / 1280, 908.25 * 480 / 720])
+
+
+def test_a_calibration_of_another_aspect_is_refused_in_one_line(tmp_path):
+    path = tmp_path / "cam.json"  # pyrealsense2's rs.intrinsics of a 640x480 stream
+    path.write_text(json.dumps({"fx": 615.5, "fy": 614.75, "ppx": 321.25, "ppy": 240.5,
+                                "width": 640, "height": 480, "model": "distortion.inverse"}))
+    with pytest.raises(camera.CameraError) as info:
+        camera.fit_intrinsics(camera.read_camera_file(path), (360, 640), "rgb/0.png")
+    message = str(info.value)
+    assert "\n" not in message and message.startswith(f"{path}: intrinsics for 640x480 images")
+    assert "rgb/0.png is 640x360" in message

@@ -213,3 +213,68 @@ def test_cli_bag_mode_matches_the_api(ckpt, completer, tmp_path, capsys, ros1):
         got = np.frombuffer(bytes(msg.data), "<f4").reshape(msg.height, msg.width)
         want = completer(rgb, mm, depth_scale=0.001)
         np.testing.assert_array_equal(np.nan_to_num(got), want)
+
+
+def _info_yaml(k, size, extra=""):
+    """A CameraInfo as realsense-ros echoes it (ROS 1 keys) with the model's name beside it."""
+    return (f"header: {{frame_id: camera_color_optical_frame}}\ncamera_name: D435\n"
+            f"height: {size[1]}\nwidth: {size[0]}\ndistortion_model: plumb_bob\n"
+            f"D: [0.0, 0.0, 0.0, 0.0, 0.0]\nK: {np.asarray(k).ravel().tolist()}\n{extra}")
+
+
+def test_cli_camera_name_leaves_float_exr_depth_in_metres(ckpt, completer, frame, tmp_path,
+                                                          capsys):
+    """camera_name: D435 gives integer depth its millimetres, never float metres its scale."""
+    rgb, mm = frame["rgb"], frame["depth"]
+    want = completer(rgb, mm, depth_scale=0.001)
+    (h, w), cam = mm.shape, tmp_path / "info.yaml"
+    cam.write_text(_info_yaml(K_NATIVE, (w, h)))
+    _write(tmp_path / "rgb.png", rgb[..., ::-1])
+    layouts.write_exr(tmp_path / "d.exr", (mm / 1000.0).astype(np.float32))  # 0 = no depth
+    _write(tmp_path / "d.png", mm)
+    args = ["--ckpt", str(ckpt), "--rgb", str(tmp_path / "rgb.png"), "--intrinsics", str(cam)]
+    assert main(args + ["--depth", str(tmp_path / "d.exr"), "--out", str(tmp_path / "e.png")]) == 0
+    assert "depth scale 1 (float depth: metres)" in capsys.readouterr().out
+    np.testing.assert_array_equal(np.load(tmp_path / "e.npy"), want)
+    assert main(args + ["--depth", str(tmp_path / "d.png"), "--out", str(tmp_path / "p.png")]) == 0
+    assert (f"depth scale 0.001 m per unit (from the D435 default, camera name in {cam})"
+            in capsys.readouterr().out)
+    np.testing.assert_array_equal(np.load(tmp_path / "p.npy"), want)
+    # A scale the file states applies to float depth too; the fix names what to drop.
+    cam.write_text(_info_yaml(K_NATIVE, (w, h), "depth_scale: 0.001\n"))
+    assert main(args + ["--depth", str(tmp_path / "d.exr"), "--out", str(tmp_path / "s.png")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"drop depth_scale in {cam}" in err, err
+    assert not (tmp_path / "s.png").exists()
+
+
+def test_cli_calibration_at_another_resolution(ckpt, tmp_path, capsys):
+    """A 1280x720 calibration with 640x360 frames: K halved (hand values), one line says so;
+    a 640x480 calibration is refused in one line before anything is written."""
+    frame = synthetic_frame(5, hw=(360, 640))
+    _write(tmp_path / "rgb.png", frame["rgb"][..., ::-1])
+    _write(tmp_path / "d.png", frame["depth"])
+    k1280 = np.array([[910.5, 0, 641.0], [0, 908.25, 359.5], [0, 0, 1]])
+    (tmp_path / "info.yaml").write_text(_info_yaml(k1280, (1280, 720)))
+    base = ["--ckpt", str(ckpt), "--rgb", str(tmp_path / "rgb.png"), "--depth",
+            str(tmp_path / "d.png"), "--keep_measured"]
+    assert main(base + ["--out", str(tmp_path / "a.png"), "--intrinsics",
+                        str(tmp_path / "info.yaml")]) == 0
+    notes = [line for line in capsys.readouterr().out.splitlines() if "scaled" in line]
+    assert notes == [f"{tmp_path / 'info.yaml'}: intrinsics for 1280x720 images scaled to the "
+                     f"640x360 frames (x0.5, y0.5): fx 455.25, fy 454.125, cx 320.5, cy 179.75"]
+    assert main(base + ["--out", str(tmp_path / "b.png"), "--intrinsics",
+                        "455.25,454.125,320.5,179.75"]) == 0
+    np.testing.assert_array_equal(camera.read_ply(tmp_path / "a.ply")[0],
+                                  camera.read_ply(tmp_path / "b.ply")[0])
+    capsys.readouterr()
+    (tmp_path / "vga.json").write_text(json.dumps({  # pyrealsense2's rs.intrinsics, 640x480
+        "fx": 615.5, "fy": 614.75, "ppx": 321.25, "ppy": 240.5, "width": 640, "height": 480}))
+    assert main(base + ["--out", str(tmp_path / "c.png"), "--intrinsics",
+                        str(tmp_path / "vga.json")]) == 2
+    err = capsys.readouterr().err
+    assert err == (f"error: {tmp_path / 'vga.json'}: intrinsics for 640x480 images (aspect "
+                   f"1.333), but {tmp_path / 'rgb.png'} is 640x360 (aspect 1.778); a "
+                   f"calibration scales only to a size of the same aspect: give the camera "
+                   f"file of the 640x360 stream\n")
+    assert not (tmp_path / "c.png").exists()

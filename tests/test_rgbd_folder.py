@@ -119,8 +119,8 @@ def _break(root, how):
         (root / "camera.json").unlink()
     elif how == "bad camera file":
         (root / "camera.json").write_text(json.dumps({"fx": 10, "fy": 10}))
-    elif how == "camera size differs":
-        layouts.write_rgbd_folder_camera(root, K, (W * 2, H * 2), 0.001)
+    elif how == "camera aspect differs":  # 32x12 is no resize of 16x12
+        layouts.write_rgbd_folder_camera(root, K, (W * 2, H), 0.001)
     elif how == "depth_scale not 1/k":
         layouts.write_rgbd_folder_camera(root, K, (W, H), 0.0003)
     elif how == "missing depth":
@@ -154,7 +154,8 @@ def _break(root, how):
 BAD = {  # how -> (error class, text the one-line message must contain)
     "no camera file": (files.DatasetNotFoundError, "camera.json"),
     "bad camera file": (files.CorruptFileError, "camera.json: no intrinsics found"),
-    "camera size differs": (files.CorruptFileError, "describes a 32x24 camera"),
+    "camera aspect differs": (files.CorruptFileError, "intrinsics for 32x12 images (aspect "
+                              "2.667), but"),
     "depth_scale not 1/k": (files.CorruptFileError, "1/k metres per unit"),
     "missing depth": (files.DatasetNotFoundError, "a/depth/1.png: missing"),
     "missing gt": (files.DatasetNotFoundError, "a/depth_gt/0.png: missing"),
@@ -183,3 +184,44 @@ def test_bad_layout_refused_naming_the_file(tmp_path, how):
                 _load(root, item)
     message = str(info.value)
     assert text in message, message
+
+
+def test_camera_file_at_twice_the_size_is_scaled_once_with_a_note(tmp_path, capsys):
+    root = write_tree(tmp_path / "s", scenes=("a",))
+    # the same camera calibrated at 32x24: K doubled
+    layouts.write_rgbd_folder_camera(root, np.diag([2.0, 2.0, 1.0]) @ K, (2 * W, 2 * H), 0.001)
+    builder = rgbd_folder.RgbdFolder(config="native", data_dir=str(tmp_path / "_unused"))
+    for item in _list(root)["train"]:
+        _, ex = builder.load_example(root, item)
+        np.testing.assert_allclose(ex["intrinsics_native"], K, rtol=0, atol=1e-6)
+    lines = capsys.readouterr().out.splitlines()
+    assert lines == [f"{root / 'camera.json'}: intrinsics for 32x24 images scaled to the 16x12 "
+                     f"frames (x0.5, y0.5): fx 10, fy 10.5, cx 7.5, cy 5.5"]
+
+
+def _depth(ex, key):
+    return cv2.imdecode(np.frombuffer(ex[key], np.uint8), cv2.IMREAD_UNCHANGED)
+
+
+def test_a_camera_name_sets_the_unit_of_integer_depth_only(tmp_path):
+    """camera_name: D435 (no depth_scale): EXR metres stay metres, stored at 0.1 mm; a uint16
+    PNG in the same frame makes the frame D435 millimetres."""
+    root = write_tree(tmp_path / "n", scenes=("a",), frames=("0",))
+    (root / "camera.yaml").write_text(  # a ROS camera_calibration YAML, as the tool writes it
+        f"image_width: {W}\nimage_height: {H}\ncamera_name: D435\ncamera_matrix:\n  rows: 3\n"
+        f"  cols: 3\n  data: {K.ravel().tolist()}\ndistortion_model: plumb_bob\n")
+    (root / "camera.json").unlink()
+    metres = np.full((H, W), 0.81234, np.float32)
+    for key in ("depth", "depth_gt"):
+        (root / "a" / key / "0.png").unlink()
+        layouts.write_exr(root / "a" / key / "0.exr", metres)
+    item = _list(root)["train"][0]
+    _, ex = _load(root, item)
+    assert ex["depth_scale"] == np.float32(0.0001) and ex["camera"] == "D435"
+    np.testing.assert_array_equal(_depth(ex, "depth_gt"), 8123)  # round(0.81234 / 0.0001)
+    cv2.imwrite(str(root / "a" / "depth_gt" / "0.png"), np.full((H, W), 812, np.uint16))
+    (root / "a" / "depth_gt" / "0.exr").unlink()
+    _, ex = _load(root, _list(root)["train"][0])
+    assert ex["depth_scale"] == np.float32(0.001)  # the D435's millimetres, for both files
+    np.testing.assert_array_equal(_depth(ex, "depth"), 812)  # round(0.81234 / 0.001)
+    np.testing.assert_array_equal(_depth(ex, "depth_gt"), 812)

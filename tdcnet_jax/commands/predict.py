@@ -8,7 +8,8 @@
         --rgb A.png --depth B.png --out C.png
 
 Inputs as in ``tdcnet_jax.predict.frames``. Every input is read and checked before anything is
-written; bad input ends with one ``error: ...`` line and exit status 2 (``tdcnet_jax.commands.cli``).
+written; bad input ends with one ``error: ...`` line and exit status 2
+(``tdcnet_jax.commands.cli``).
 
 Outputs, beside ``--out``: ``C.png`` the completed depth as a 16-bit PNG in the input's units
 (millimetres for float-metre input; values that do not fit 16 bits are written as 0),
@@ -22,11 +23,16 @@ progress is a bar on a terminal, a line per 10 % in a log, nothing with ``--quie
 ``C.npy`` is the same depth as float32 metres, and the ``.ply`` is nearest-upsampled, so without
 "flying pixels" between surfaces (``--clip`` keeps a depth range). The depth scale used is
 printed with where it came from (``--depth_scale``, the ``--intrinsics`` camera file's
-``depth_scale``, or the default), and NaN/inf depth pixels (read as missing) are counted in one
-line per frame.
+``depth_scale``, the RealSense model its ``name`` / ``camera_name`` names, or the default), and
+NaN/inf depth pixels (read as missing) are counted in one line per frame. A model name sets the
+scale of integer depth only: float depth (EXR, float .npy/.tiff) is metres unless
+``--depth_scale`` or the file's ``depth_scale`` states a scale. A camera file's image size
+(``width``/``height``, ...) that differs from the frames' is scaled to them when the aspect
+ratio is the same (one line says so) and refused otherwise.
 
 ``--bag IN --out OUT``: a ROS 1 (.bag) or ROS 2 (folder) bag of colour and depth images is
-completed into a new bag of the same kind (``tdcnet_jax.predict.ros_bags``; needs the ``[ros]`` extra).
+completed into a new bag of the same kind (``tdcnet_jax.predict.ros_bags``; needs the ``[ros]``
+extra).
 
 The compiled model is kept in JAX's persistent compilation cache (``--compile_cache``, default
 ``$JAX_COMPILATION_CACHE_DIR`` or ``~/.cache/tdcnet_jax/jax_cache``): the first run says
@@ -70,7 +76,7 @@ from tdcnet_jax.predict.frames import (
     Frame,
     InputError,
     check_depth_scale,
-    check_intrinsics,
+    fit_intrinsics,
     hw_text,
     parse_camera,
     prepare_frame,
@@ -81,6 +87,28 @@ from tdcnet_jax.runtime import host_memory, progress
 PREVIEW_SUFFIX = "_preview.png"
 BACKENDS = ("jax", "openvino")
 PRECISIONS = ("f32", "bf16")  # OpenVINO's INFERENCE_PRECISION_HINT
+
+
+@dataclasses.dataclass(frozen=True)
+class Scales:
+    """Where the frames' depth scale comes from: ``stated`` (--depth_scale or the camera file's
+    depth_scale) applies to any depth, ``cam`` (a RealSense model in the camera file's name) only
+    to integer depth; neither: 0.001 for integer depth, metres for float depth."""
+
+    stated: float | None = None
+    stated_from: str = ""  # for the log, e.g. "--depth_scale d435"
+    stated_by: str = ""  # for a message, e.g. "--depth_scale", "depth_scale in cam.yaml"
+    cam: camera.Camera | None = None
+
+    def of(self, depth: np.ndarray) -> tuple[float | None, str, str]:
+        """(the scale for this depth array, "where it came from" for the log, what stated it)."""
+        integer = np.issubdtype(np.asarray(depth).dtype, np.integer)
+        if self.stated is not None:
+            return self.stated, f"from {self.stated_from}", self.stated_by
+        if self.cam is not None and self.cam.scale_of(integer) is not None:
+            origin = self.cam.scale_origin(integer)
+            return self.cam.scale_of(integer), f"from {origin}", origin
+        return None, "default for integer depth; pass --depth_scale if the sensor differs", ""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -178,14 +206,18 @@ def check_outputs(jobs: Sequence[Job], with_ply: bool) -> None:
             seen.add(r)
 
 
-def load_frame(job: Job, depth_scale: float | None, depth_range: tuple[float, float],
-               color_order: str = "rgb") -> Frame:
-    """Reads and validates one job's files (InputError naming the file if bad)."""
+def load_frame(job: Job, scales: Scales, depth_range: tuple[float, float],
+               color_order: str = "rgb") -> tuple[Frame, str]:
+    """Reads and validates one job's files (InputError naming the file if bad); returns the
+    frame and where its depth scale came from."""
     rgb = read_image(job.rgb, "rgb")
     depth = read_image(job.depth, "depth")
     mask = read_image(job.mask, "mask") if job.mask is not None else None
-    return prepare_frame(rgb, depth, depth_scale, depth_range, mask,
-                         (str(job.rgb), str(job.depth), str(job.mask)), color_order)
+    scale, source, stated_by = scales.of(depth)
+    frame = prepare_frame(rgb, depth, scale, depth_range, mask,
+                          (str(job.rgb), str(job.depth), str(job.mask)), color_order,
+                          stated_by or "the depth scale")
+    return frame, source
 
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
@@ -229,7 +261,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--intrinsics", default=None,
                         help="fx,fy,cx,cy in pixels at the frames' resolution, or a .npy 3x3, or "
                              "a .json/.yaml camera file (pyrealsense2 keys, ROS CameraInfo, "
-                             "Open3D intrinsic_matrix; may hold depth_scale): also write a .ply")
+                             "Open3D intrinsic_matrix; may hold depth_scale, name and the image "
+                             "size, K is scaled to frames of another size and the same aspect): "
+                             "also write a .ply")
     parser.add_argument("--clip", default=None,
                         help="MIN,MAX metres: the .ply keeps only points in this depth range")
     parser.add_argument("--ply_upsampling", default="nearest", choices=["nearest", "edge_aware"],
@@ -317,15 +351,15 @@ def write_outputs(job: Job, frame: Frame, completed: np.ndarray,
     return info
 
 
-def _scale_source(args: argparse.Namespace, cam: camera.Camera | None) -> tuple[object, str]:
-    """(the depth scale to read with, where it came from)."""
+def _scales(args: argparse.Namespace, cam: camera.Camera | None) -> Scales:
+    """The frames' depth scales: --depth_scale, else the camera file's (stated or its model's)."""
     if args.depth_scale is not None:
-        return check_depth_scale(args.depth_scale, "--depth_scale"), \
-            f"from --depth_scale {args.depth_scale}"
+        return Scales(check_depth_scale(args.depth_scale, "--depth_scale"),
+                      f"--depth_scale {args.depth_scale}", "--depth_scale")
     if cam is not None and cam.depth_scale is not None:
-        return check_depth_scale(cam.depth_scale, args.intrinsics), \
-            f"from the camera file {args.intrinsics}"
-    return None, "default for integer depth; pass --depth_scale if the sensor differs"
+        return Scales(check_depth_scale(cam.depth_scale, args.intrinsics),
+                      f"the camera file {args.intrinsics}", cam.scale_origin(True), cam)
+    return Scales(cam=cam)
 
 
 def _say_scale(frame: Frame, source: str, said: set) -> None:
@@ -441,17 +475,21 @@ def run(args: argparse.Namespace) -> None:
         completer = load_completer(args)
         depth_range = completer.depth_range
     cam = parse_camera(args.intrinsics) if args.intrinsics else None
-    depth_scale, source = _scale_source(args, cam)
+    scales = _scales(args, cam)
     preview_range = _preview_range(args.preview_range)
     clip = _clip(args.clip)
-    k = cam.k if cam is not None else None
     color_order = "bgr" if args.bgr else "rgb"
     jobs = plan_jobs(args.rgb, args.depth, args.out, args.mask)
-    check_outputs(jobs, k is not None)
+    check_outputs(jobs, cam is not None)
+    ks: dict[tuple[int, int], np.ndarray] = {}  # K at each frame size
+    notes = []
     for job in jobs:  # every frame is read and checked before anything is written
-        frame = load_frame(job, depth_scale, depth_range, color_order)
-        if k is not None:
-            check_intrinsics(k, frame.hw, str(job.rgb))
+        frame, _ = load_frame(job, scales, depth_range, color_order)
+        if cam is not None and frame.hw not in ks:
+            ks[frame.hw], note = fit_intrinsics(cam, frame.hw, str(job.rgb))
+            notes += [note] if note else []
+    for note in notes:  # after the checks: wrong input ends with its one error line alone
+        print(note)
 
     if completer is None:
         completer = load_completer(args)
@@ -463,18 +501,19 @@ def run(args: argparse.Namespace) -> None:
                       quiet=True if len(jobs) == 1 else None) as bar:
         for start in range(0, len(jobs), args.batch_size):
             chunk = jobs[start:start + args.batch_size]
-            frames = [load_frame(job, depth_scale, depth_range, color_order) for job in chunk]
+            loaded = [load_frame(job, scales, depth_range, color_order) for job in chunk]
+            frames = [frame for frame, _ in loaded]
             predictions = completer.predict_frames(frames, args.batch_size)
-            for job, frame, p in zip(chunk, frames, predictions):
+            for job, (frame, source), p in zip(chunk, loaded, predictions):
                 _say_scale(frame, source, said)
                 if frame.nonfinite:
                     print(f"{job.depth}: {frame.nonfinite} NaN/inf pixels read as missing depth")
                 depth = completer.finish(frame, p, args.keep_measured)
                 cloud = None
-                if k is not None:
+                if cam is not None:
                     cloud = camera.point_cloud(
                         completer.finish(frame, p, args.keep_measured, args.ply_upsampling),
-                        frame.rgb, k, clip)
+                        frame.rgb, ks[frame.hw], clip)
                 write_outputs(job, frame, depth, preview_range, cloud)
                 bar.write(f"{job.out}  ({hw_text(frame.hw)}, completed depth "
                           f"{float(depth.min()):.3f}-{float(depth.max()):.3f} m)")

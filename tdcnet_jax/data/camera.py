@@ -6,11 +6,16 @@ What RGB-D cameras, their SDKs and ROS give, turned into what the model and the 
   from any of: ``fx, fy, cx, cy``; pyrealsense2's ``rs.intrinsics`` fields ``fx, fy, ppx, ppy,
   width, height``; a ROS ``sensor_msgs/CameraInfo`` as a dict or YAML (``K`` in ROS 1, ``k`` in
   ROS 2, or ``camera_matrix: {data: [...]}`` of camera_calibration's YAML, with
-  ``image_width``/``image_height`` or ``width``/``height``); Open3D's
+  ``image_width``/``image_height`` or ``width``/``height``; ``xres``/``yres`` elsewhere); Open3D's
   ``PinholeCameraIntrinsic`` JSON (``intrinsic_matrix``, 9 numbers in column-major order, with
   ``width``, ``height``); or a 3x3 (or flat row-major 9) list.
 - Depth scale (:func:`parse_depth_scale`): metres per depth unit, a number or a RealSense model
-  name (``REALSENSE_DEPTH_SCALES``: the default ``get_depth_scale()`` of each model).
+  name (``REALSENSE_DEPTH_SCALES``: the default ``get_depth_scale()`` of each model). A camera
+  file's ``depth_scale`` (or ``depth_units``) is a scale the user states and applies to any depth;
+  a RealSense model in its ``name`` / ``camera_name`` only implies the unit of integer depth
+  (:meth:`Camera.scale_of`): float depth is metres unless a scale is stated.
+- Image size (:func:`fit_intrinsics`): K at a camera file's ``width``/``height`` is scaled to a
+  frame of another size with the same aspect ratio (with a one-line note), refused otherwise.
 - Colour order (:func:`to_rgb`): ``"rgb"`` or ``"bgr"`` (RealSense ``bgr8``, ``cv2.imread``).
 - Missing depth (:func:`missing_to_zero`): NaN and inf are "no measurement" (ROS REP 118), as 0
   is; they become 0 and are counted.
@@ -32,6 +37,7 @@ import dataclasses
 import json
 import os
 import pathlib
+import re
 from collections.abc import Mapping
 from typing import Any
 
@@ -45,6 +51,11 @@ REALSENSE_DEPTH_SCALES = {
     "d400": 0.001, "d415": 0.001, "d435": 0.001, "d435i": 0.001, "d455": 0.001, "d457": 0.001,
     "d405": 0.0001, "l515": 0.00025,
 }
+# Keys of a camera file that state its depth scale (RealSense's option is "depth units").
+SCALE_KEYS = ("depth_scale", "depth_units")
+# A camera file's image size and a frame's may differ by this relative aspect ratio and still be
+# one stream at two resolutions (K is then scaled).
+ASPECT_TOLERANCE = 0.01
 COLOR_ORDERS = ("rgb", "bgr")
 UPSAMPLING = ("nearest", "edge_aware", "bilinear")
 # Edge-aware upsampling treats neighbouring depths as one surface when they differ by less than
@@ -59,13 +70,34 @@ class CameraError(UserError):
 
 @dataclasses.dataclass(frozen=True)
 class Camera:
-    """One camera's description: k (3, 3) float64 pixels; size (width, height) or None when
-    the source does not say; depth_scale metres per unit or None; name (e.g. "D435")."""
+    """One camera's description: k (3, 3) float64 pixels at ``size``; size (width, height) or
+    None when the source does not say; depth_scale: metres per unit the source states, or None;
+    name (e.g. "D435"); model_scale: the default scale of the RealSense model ``name`` names
+    (integer depth only), or None; source: the file it came from and scale_key: the key that
+    stated depth_scale, for messages."""
 
     k: np.ndarray
     size: tuple[int, int] | None = None
     depth_scale: float | None = None
     name: str = ""
+    model_scale: float | None = None
+    source: str = ""
+    scale_key: str = "depth_scale"
+
+    def scale_of(self, integer: bool) -> float | None:
+        """Metres per unit of depth of this kind: the stated scale; else, for integer depth, the
+        model's; None = the reader's default (float depth: metres)."""
+        if self.depth_scale is not None:
+            return self.depth_scale
+        return self.model_scale if integer else None
+
+    def scale_origin(self, integer: bool) -> str:
+        """Where ``scale_of(integer)`` comes from, e.g. "depth_scale in cam.yaml"."""
+        if self.depth_scale is not None:
+            return f"{self.scale_key} in {self.source or 'the camera file'}"
+        if integer and self.model_scale is not None:
+            return f"the {self.name} default, camera name in {self.source or 'the camera file'}"
+        return ""
 
 
 # ------------------------------------------------------------------------------ depth scale
@@ -95,6 +127,15 @@ def parse_depth_scale(value: Any, name: str = "depth_scale") -> float:
     return scale
 
 
+def model_depth_scale(name: str) -> float | None:
+    """The default scale of the RealSense model a camera name names ("D435", "Intel RealSense
+    D435I", "d405_camera"), or None."""
+    for token in re.split(r"[^a-z0-9]+", name.strip().lower()):
+        if token in REALSENSE_DEPTH_SCALES:
+            return REALSENSE_DEPTH_SCALES[token]
+    return None
+
+
 def depth_scale_name(scale: float) -> str:
     """The RealSense models whose default depth scale is ``scale`` (for messages), or ""."""
     names = [k.upper() for k, v in REALSENSE_DEPTH_SCALES.items() if np.isclose(v, scale)]
@@ -116,7 +157,7 @@ def _matrix(value: Any, key: str, where: str, column_major: bool = False) -> np.
 
 
 def _size(d: Mapping[str, Any], where: str) -> tuple[int, int] | None:
-    for wk, hk in (("width", "height"), ("image_width", "image_height")):
+    for wk, hk in (("width", "height"), ("image_width", "image_height"), ("xres", "yres")):
         if wk in d and hk in d:
             try:
                 w, h = int(d[wk]), int(d[hk])
@@ -197,20 +238,24 @@ def read_structured(path: str | os.PathLike) -> Any:
 
 def camera_from_mapping(d: Any, where: str) -> Camera:
     """A camera description: the intrinsics (any supported form, at the top level or under
-    ``intrinsics``), optional ``depth_scale`` (number or RealSense name) and ``name``."""
+    ``intrinsics``), an optional stated scale (``depth_scale`` or ``depth_units``: a number or a
+    RealSense name) and ``name`` / ``camera_name`` (a RealSense model there implies the scale of
+    integer depth only)."""
     if not isinstance(d, Mapping):
         raise CameraError(f"{where}: expected a mapping with the camera's intrinsics")
     inner = d.get("intrinsics", d)
     k, size = intrinsics_from_mapping(inner, where)
     if size is None and isinstance(inner, Mapping) and inner is not d:
         size = _size(d, where)
-    scale = d.get("depth_scale")
+    stated = {key: parse_depth_scale(d[key], f"{where}: {key}") for key in SCALE_KEYS
+              if d.get(key) is not None}
+    if len(set(stated.values())) > 1:
+        raise CameraError(f"{where}: depth_scale {stated['depth_scale']:g} and depth_units "
+                          f"{stated['depth_units']:g} differ; keep one")
+    key = next(iter(stated), "depth_scale")
     name = str(d.get("name", d.get("camera_name", "")) or "")
-    if scale is None and name.lower() in REALSENSE_DEPTH_SCALES:
-        scale = name
-    return Camera(k=k, size=size,
-                  depth_scale=None if scale is None else parse_depth_scale(
-                      scale, f"{where}: depth_scale"), name=name)
+    return Camera(k=k, size=size, depth_scale=stated.get(key), name=name,
+                  model_scale=model_depth_scale(name), source=where, scale_key=key)
 
 
 def read_camera_file(path: str | os.PathLike) -> Camera:
@@ -223,6 +268,31 @@ def scale_intrinsics(k: np.ndarray, from_size: tuple[int, int], to_size: tuple[i
     fy, cy by H1/H0."""
     sx, sy = to_size[0] / from_size[0], to_size[1] / from_size[1]
     return np.diag([sx, sy, 1.0]) @ np.asarray(k, np.float64)
+
+
+def fit_intrinsics(cam: Camera, hw: tuple[int, int], frame: str = "the frame"
+                   ) -> tuple[np.ndarray, str | None]:
+    """K (3, 3) for a frame of (H, W) = ``hw``, and a one-line note when K had to be scaled.
+
+    A camera without a size, or of the frame's size: its K. Another size of the same aspect
+    ratio (within ASPECT_TOLERANCE): K scaled to the frame (:func:`scale_intrinsics`) and a
+    note. Another aspect ratio: CameraError naming the camera file, its size and the frame's.
+    """
+    h, w = int(hw[0]), int(hw[1])
+    if cam.size is None or tuple(cam.size) == (w, h):
+        return cam.k, None
+    w0, h0 = cam.size
+    where = cam.source or "camera"
+    if abs((w / h) / (w0 / h0) - 1) > ASPECT_TOLERANCE:
+        raise CameraError(
+            f"{where}: intrinsics for {w0}x{h0} images (aspect {w0 / h0:.4g}), but {frame} is "
+            f"{w}x{h} (aspect {w / h:.4g}); a calibration scales only to a size of the same "
+            f"aspect: give the camera file of the {w}x{h} stream")
+    k = scale_intrinsics(cam.k, (w0, h0), (w, h))
+    note = (f"{where}: intrinsics for {w0}x{h0} images scaled to the {w}x{h} frames "
+            f"(x{w / w0:.4g}, y{h / h0:.4g}): fx {k[0, 0]:.6g}, fy {k[1, 1]:.6g}, "
+            f"cx {k[0, 2]:.6g}, cy {k[1, 2]:.6g}")
+    return k, note
 
 
 # ---------------------------------------------------------------------------- colour, depth

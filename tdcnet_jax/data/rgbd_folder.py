@@ -11,13 +11,16 @@ Layout (``manual_dir``; names of scenes and frames are yours, frames pair by fil
     ROOT/<scene>/mask/<frame>.png        optional (all frames of a scene or none): non-zero on
                                          the transparent objects
 
-Depth files: 16-bit PNG (or integer .npy) in units of the camera's ``depth_scale`` metres, or
-float metres as .exr (the ``R`` channel) or float .npy (stored rounded to the camera's unit);
-0, NaN and inf = missing. Camera file: the intrinsics at the images' size in any form
-``tdcnet_jax.camera`` reads (``fx, fy, cx, cy``; pyrealsense2's ``fx, fy, ppx, ppy, width,
-height``; a ROS CameraInfo ``K``/``k`` or ``camera_matrix.data``; Open3D's
+Depth files: 16-bit PNG (or integer .npy) in units of the camera's depth scale, or float
+metres as .exr (the ``R`` channel) or float .npy/.tiff; 0, NaN and inf = missing. A frame is
+stored in one unit: the camera's scale when a file of the frame is integer, else the stated
+``depth_scale`` or 0.0001 m (float metres are rounded to it). Camera file: the intrinsics in any
+form ``tdcnet_jax.data.camera`` reads (``fx, fy, cx, cy``; pyrealsense2's ``fx, fy, ppx, ppy,
+width, height``; a ROS CameraInfo ``K``/``k`` or ``camera_matrix.data``; Open3D's
 ``intrinsic_matrix``), plus ``depth_scale`` (metres per unit, or a RealSense model such as
-``"d435"``; needed for integer depth) and optionally ``name``. E.g.
+``"d435"``) and optionally ``name``; a RealSense model as ``name`` / ``camera_name`` gives the
+scale of integer depth only. An image size in the file other than the images' is scaled to
+them when the aspect ratio is the same (one line says so), refused otherwise. E.g.
 ``{"fx": 615.2, "fy": 615.0, "ppx": 320.4, "ppy": 241.7, "width": 640, "height": 480,
 "depth_scale": "d435", "name": "D435"}``.
 
@@ -33,6 +36,7 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
+import threading
 
 import numpy as np
 
@@ -47,6 +51,7 @@ DEPTH_SUFFIXES = (".png", ".npy", ".exr", ".tif", ".tiff")
 MASK_SUFFIXES = (".png", ".npy", ".bmp")
 FOLDERS = ("rgb", "depth", "depth_gt", "mask")
 TEST_FRACTION = 0.2
+FLOAT_UNIT = 0.0001  # metres per stored unit of float-metre depth without a stated scale
 
 LAYOUT = """\
   MANUAL_DIR/camera.json (or .yaml)     intrinsics + depth_scale (or MANUAL_DIR/<scene>/camera.json)
@@ -175,12 +180,9 @@ def scene_frames(root: pathlib.Path, scene: str) -> list[Frame]:
                   mask[stem] if mask is not None else None, cfile) for stem in rgb]
 
 
-def read_depth_units(path: pathlib.Path, scale: float | None) -> tuple[np.ndarray, float]:
-    """A depth file -> ((H, W) uint16 units, metres per unit).
-
-    Integer files keep their units (``scale`` must be known); float files (.exr, float .npy)
-    are metres, rounded to ``scale`` (default 0.0001 m) units.
-    """
+def read_depth_file(path: pathlib.Path) -> np.ndarray:
+    """A depth file -> (H, W) as stored: integers (units; 16-bit at most) or float metres
+    (NaN, inf and negative values as 0)."""
     suffix = path.suffix.lower()
     if suffix == ".exr":
         try:
@@ -199,14 +201,7 @@ def read_depth_units(path: pathlib.Path, scale: float | None) -> tuple[np.ndarra
     if depth.ndim != 2:
         raise files.CorruptFileError(f"{path}: depth has shape {depth.shape}; expected (H, W)")
     if np.issubdtype(depth.dtype, np.floating):
-        depth, _ = cam.missing_to_zero(depth)
-        scale = scale or 0.0001
-        units = np.round(np.maximum(depth, 0) / scale)
-        if units.max(initial=0) > np.iinfo(np.uint16).max:
-            raise files.DepthUnitError(
-                f"{path}: float depth up to {float(depth.max()):.4g} m does not fit 16 bits of "
-                f"{scale:g} m; give depth in metres (or set a coarser depth_scale)")
-        return units.astype(np.uint16), scale
+        return np.maximum(cam.missing_to_zero(depth)[0], 0)
     if depth.dtype != np.uint16 and not (np.issubdtype(depth.dtype, np.integer)
                                          and depth.dtype.itemsize > 1
                                          and depth.min(initial=0) >= 0
@@ -214,11 +209,33 @@ def read_depth_units(path: pathlib.Path, scale: float | None) -> tuple[np.ndarra
         raise files.DepthUnitError(
             f"{path}: depth is {depth.dtype}; expected 16-bit integer units or float metres "
             f"(an 8-bit depth image is a preview, not the sensor's depth)")
+    return depth
+
+
+def frame_unit(camera: cam.Camera, depths: list[tuple[pathlib.Path, np.ndarray]]) -> float:
+    """The metres per unit a frame's depth files are stored in: the camera's scale of integer
+    depth when one of them is integer, else its stated depth_scale or FLOAT_UNIT."""
+    integer = [p for p, d in depths if not np.issubdtype(d.dtype, np.floating)]
+    if not integer:
+        return camera.scale_of(integer=False) or FLOAT_UNIT
+    scale = camera.scale_of(integer=True)
     if scale is None:
         raise files.CorruptFileError(
-            f"{path}: integer depth needs the camera's depth_scale (metres per unit, or a "
-            f"RealSense model such as \"d435\") in its camera file")
-    return depth.astype(np.uint16), scale
+            f"{integer[0]}: integer depth needs the camera's depth_scale (metres per unit, or a "
+            f"RealSense model such as \"d435\") in its camera file {camera.source}")
+    return scale
+
+
+def to_units(depth: np.ndarray, path: pathlib.Path, scale: float) -> np.ndarray:
+    """(H, W) integer units or float metres -> (H, W) uint16 units of ``scale`` metres."""
+    if not np.issubdtype(depth.dtype, np.floating):
+        return depth.astype(np.uint16)
+    units = np.round(depth / scale)
+    if units.max(initial=0) > np.iinfo(np.uint16).max:
+        raise files.DepthUnitError(
+            f"{path}: float depth up to {float(depth.max()):.4g} m does not fit 16 bits of "
+            f"{scale:g} m; give depth in metres (or set a coarser depth_scale)")
+    return units.astype(np.uint16)
 
 
 class RgbdFolder(builder.DepthDatasetBuilder):
@@ -257,17 +274,28 @@ class RgbdFolder(builder.DepthDatasetBuilder):
             cache[path] = read_camera(path)
         return cache[path]
 
+    def _intrinsics(self, camera: cam.Camera, hw: tuple[int, int], rgb: pathlib.Path):
+        """K at the images' (H, W) (``camera.fit_intrinsics``); a scaled K's note is printed
+        once per camera file and size."""
+        with self.__dict__.setdefault("_k_lock", threading.Lock()):
+            cache = self.__dict__.setdefault("_k_cache", {})
+            key = (camera.source, tuple(hw))
+            if key not in cache:
+                try:
+                    cache[key], note = cam.fit_intrinsics(camera, hw, str(rgb))
+                except cam.CameraError as e:
+                    raise files.CorruptFileError(str(e)) from None
+                if note:
+                    print(note, flush=True)
+            return cache[key]
+
     def load_example(self, root: pathlib.Path, frame: Frame) -> tuple[str, dict]:
         camera = self._camera(frame.camera_file)
         rgb, rgb_bytes = files.read_rgb(frame.rgb)
-        depth, scale = read_depth_units(frame.depth, camera.depth_scale)
-        depth_gt, _ = read_depth_units(frame.depth_gt, scale)
+        raw = [(p, read_depth_file(p)) for p in (frame.depth, frame.depth_gt)]
+        scale = frame_unit(camera, raw)
+        depth, depth_gt = (to_units(d, p, scale) for p, d in raw)
         hw = rgb.shape[:2]
-        if camera.size is not None and camera.size != (hw[1], hw[0]):
-            raise files.CorruptFileError(
-                f"{frame.rgb}: {hw[1]}x{hw[0]}, but {frame.camera_file} describes a "
-                f"{camera.size[0]}x{camera.size[1]} camera; give the intrinsics at the images' "
-                f"size")
         mask = (files.read_mask(frame.mask) if frame.mask is not None and
                 frame.mask.suffix.lower() != ".npy" else None)
         if frame.mask is not None and mask is None:
@@ -281,7 +309,8 @@ class RgbdFolder(builder.DepthDatasetBuilder):
                 raise files.CorruptFileError(
                     f"{path}: {array.shape[1]}x{array.shape[0]}, but {frame.rgb.name} is "
                     f"{hw[1]}x{hw[0]}; every file of a frame has the colour image's size")
-        cx, cy = camera.k[0, 2], camera.k[1, 2]
+        k = self._intrinsics(camera, hw, frame.rgb)
+        cx, cy = k[0, 2], k[1, 2]
         if not (0 <= cx <= hw[1] and 0 <= cy <= hw[0]):
             raise files.CorruptFileError(
                 f"{frame.camera_file}: principal point ({cx:g}, {cy:g}) lies outside the "
@@ -293,5 +322,5 @@ class RgbdFolder(builder.DepthDatasetBuilder):
                "source": str(frame.rgb.relative_to(root))}
         example = self.finish_example(
             rgb=rgb, depth=depth, depth_gt=depth_gt, depth_scale=scale, mask=mask,
-            k_native=camera.k, native_hw=hw, ids=ids, rgb_bytes=rgb_bytes)
+            k_native=k, native_hw=hw, ids=ids, rgb_bytes=rgb_bytes)
         return f"{frame.scene}/{frame.frame}", example

@@ -121,7 +121,8 @@ def _scale_fix(scale: float) -> str:
 
 
 def raw_depth_to_metres(depth: Any, depth_scale: float | None, depth_range: tuple[float, float],
-                        name: str = "depth") -> tuple[np.ndarray, float, float, int]:
+                        name: str = "depth", scale_from: str = "the depth scale"
+                        ) -> tuple[np.ndarray, float, float, int]:
     """Raw depth -> ((H, W) float32 metres after the strict range cut, metres per input unit
     for writing, the scale it was read with, the number of NaN/inf pixels read as missing).
 
@@ -129,6 +130,7 @@ def raw_depth_to_metres(depth: Any, depth_scale: float | None, depth_range: tupl
     floats in metres (``depth_scale`` None or 1) or in units of ``depth_scale``; NaN/inf =
     missing. Raises InputError for implausible units (median valid depth outside
     PLAUSIBLE_MEDIAN_M) and frames with no depth inside ``depth_range`` (metres).
+    ``scale_from`` names where a given ``depth_scale`` was stated (the fix may be to drop it).
     """
     depth = np.asarray(depth)
     if depth.ndim == 3 and depth.shape[-1] == 1:
@@ -157,7 +159,8 @@ def raw_depth_to_metres(depth: Any, depth_scale: float | None, depth_range: tupl
             fix = (f"float depth is read as metres and this looks like millimetres: pass "
                    f"{_scale_fix(0.001)} or divide it by 1000")
         elif not is_int and median < PLAUSIBLE_MEDIAN_M[0] and median / scale >= 0.1:
-            fix = "this float depth looks like metres already: drop the depth scale"
+            fix = (f"this float depth looks like metres already: drop {scale_from} (float "
+                   f"depth is read as metres without one)")
         else:
             fix = ("pass the sensor's metres per unit, e.g. " + _scale_fix(0.001) +
                    " for millimetres, 0.00025 for an L515")
@@ -188,14 +191,15 @@ def check_mask(mask: Any, hw: tuple[int, int], name: str = "mask") -> np.ndarray
 def prepare_frame(rgb: Any, depth: Any, depth_scale: float | None,
                   depth_range: tuple[float, float], mask: Any = None,
                   names: tuple[str, str, str] = ("rgb", "depth", "mask"),
-                  color_order: str = "rgb") -> Frame:
+                  color_order: str = "rgb", scale_from: str = "the depth scale") -> Frame:
     """Validates one frame and converts its depth to metres (range cut); InputError if bad.
 
-    ``names`` (files or argument names) appear in the messages.
+    ``names`` (files or argument names) and ``scale_from`` (where ``depth_scale`` was stated)
+    appear in the messages.
     """
     rgb = check_rgb(rgb, names[0], color_order)
     metres, unit, scale, nonfinite = raw_depth_to_metres(depth, depth_scale, depth_range,
-                                                         names[1])
+                                                         names[1], scale_from)
     if metres.shape != rgb.shape[:2]:
         raise InputError(
             f"{names[1]}: size {hw_text(metres.shape)} differs from {names[0]} "
@@ -257,7 +261,8 @@ def parse_camera(text: str) -> camera.Camera:
     """``--intrinsics``: ``fx,fy,cx,cy``; a .npy holding a 3x3 matrix; or a .json / .yaml camera
     file in any form ``tdcnet_jax.camera`` reads (fx, fy, cx, cy; pyrealsense2's fx, fy, ppx,
     ppy, width, height; a ROS CameraInfo's K / k or camera_matrix.data; Open3D's column-major
-    intrinsic_matrix; a 3x3 list), optionally with ``depth_scale``. InputError if unusable."""
+    intrinsic_matrix; a 3x3 list), optionally with ``depth_scale``, ``name`` and the image size
+    (``fit_intrinsics`` scales K to the frames). InputError if unusable."""
     path = pathlib.Path(text)
     suffix = path.suffix.lower()
     if suffix in (".json", ".yaml", ".yml"):
@@ -265,7 +270,8 @@ def parse_camera(text: str) -> camera.Camera:
         try:
             content = camera.read_structured(path)
             if isinstance(content, (list, tuple)):
-                return camera.Camera(k=camera.intrinsics_from_mapping(content, str(path))[0])
+                return camera.Camera(k=camera.intrinsics_from_mapping(content, str(path))[0],
+                                     source=str(path))
             return camera.camera_from_mapping(content, str(path))
         except camera.CameraError as e:
             raise InputError(str(e)) from None
@@ -274,7 +280,7 @@ def parse_camera(text: str) -> camera.Camera:
         try:
             value = np.load(io.BytesIO(data), allow_pickle=False)
             return camera.Camera(k=camera.intrinsics_from_mapping(
-                np.asarray(value, np.float64), str(path))[0])
+                np.asarray(value, np.float64), str(path))[0], source=str(path))
         except (ValueError, OSError, EOFError) as e:
             raise InputError(f"{path}: cannot read intrinsics ({e}); expected a 3x3 camera "
                              f"matrix") from None
@@ -293,6 +299,18 @@ def parse_camera(text: str) -> camera.Camera:
 def parse_intrinsics(text: str) -> np.ndarray:
     """The (3, 3) K of ``parse_camera(text)``."""
     return parse_camera(text).k
+
+
+def fit_intrinsics(cam: camera.Camera, hw: tuple[int, int], frame_name: str
+                   ) -> tuple[np.ndarray, str | None]:
+    """``camera.fit_intrinsics`` (K for the (H, W) frame, and a note when it was scaled), then
+    :func:`check_intrinsics`; InputError naming the camera file and both sizes if unusable."""
+    try:
+        k, note = camera.fit_intrinsics(cam, hw, frame_name)
+    except camera.CameraError as e:
+        raise InputError(str(e)) from None
+    check_intrinsics(k, hw, frame_name)
+    return k, note
 
 
 def check_intrinsics(k: np.ndarray, hw: tuple[int, int], frame_name: str) -> None:
