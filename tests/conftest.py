@@ -195,5 +195,8 @@ SLOWEST_FILES = ("test_train.py", "test_ablation_configs.py", "test_train_lib.py
 
 
 def pytest_collection_modifyitems(config, items):
+    for item in items:  # a child pytest at XLA's default level compiles the full model's step
+        if item.get_closest_marker("default_xla") is not None:
+            item.add_marker(pytest.mark.slow)
     items.sort(key=lambda item: (SLOWEST_FILES.index(item.path.name)
                                  if item.path.name in SLOWEST_FILES else len(SLOWEST_FILES)))

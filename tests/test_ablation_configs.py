@@ -99,6 +99,7 @@ def batches(synthetic_tfds):
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ABLATIONS)
 def test_each_config_trains_a_few_steps_with_its_variant(name, batches, synthetic_tfds):
     config = _tiny(load(name), synthetic_tfds)
@@ -152,6 +153,7 @@ def test_beta_follows_the_row_loss_rule(name):
         assert betas[3] == pytest.approx(alpha * config.loss.reduced_factor)
 
 
+@pytest.mark.slow
 def test_a_variant_trains_and_its_checkpoint_restores_it(synthetic_tfds, tmp_path):
     from tdcnet_jax.training import trainer  # noqa: PLC0415
 

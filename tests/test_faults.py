@@ -366,6 +366,7 @@ def _flat(variables) -> dict:
             for k, v in jax.tree_util.tree_leaves_with_path(variables)}
 
 
+@pytest.mark.slow
 def test_train_resumes_past_a_damaged_step_to_the_same_parameters(train_env, tmp_path):
     workdir = tmp_path / "run"
     first = _train(train_env, workdir, "--max_steps=4", "--config.data.num_workers=1")
@@ -412,6 +413,7 @@ def _running(pid: int) -> bool:
     return state != "Z"  # a zombie has ended (only its exit status waits for a reaper)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not pathlib.Path("/proc/self/stat").exists(), reason="needs /proc")
 def test_kill_9_of_training_leaves_no_worker_running(train_env, tmp_path):
     workdir = tmp_path / "killed"

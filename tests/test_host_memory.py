@@ -11,9 +11,9 @@ import textwrap
 
 import pytest
 
-pytestmark = pytest.mark.skipif(
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(
     not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc",
-    reason="the settings are glibc's")
+    reason="the settings are glibc's")]
 
 # A jitted function with a few hundred MiB of XLA scratch space (the cumsum and its input are
 # intermediates, not outputs), run 8 times; prints the minor page faults of runs 3-8, the

@@ -24,6 +24,8 @@ from conftest import REPO_ROOT, xla_flags
 
 from tdcnet_jax import configs
 
+pytestmark = pytest.mark.slow  # wheels installed into fresh venvs
+
 # Libraries of [train] that the core must not import (nor need).
 TRAINING_LIBRARIES = ("tensorflow_datasets", "grain", "tensorboardX", "h5py")
 CASE = "seed1_96x128_b2"

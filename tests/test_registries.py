@@ -59,6 +59,7 @@ def registered():
     BRANCHES.pop(BRANCH)
 
 
+@pytest.mark.slow
 def test_a_dataset_and_a_branch_registered_from_outside_train_a_step(registered, tmp_path):
     raw = tmp_path / "download"
     generate_raw(raw, GeneratorConfig(num_scenes=3, seed=7), workers=1)

@@ -30,6 +30,7 @@ def _loss_and_grads(model, variables, batch):
     return float(value), grads, stats, grad_fn
 
 
+@pytest.mark.slow
 def test_remat_gives_the_same_loss_and_gradients():
     batch = {k: jnp.asarray(v) for k, v in make_batch(seed=5, b=2).items()}
     plain = create_model(**TINY)
@@ -78,6 +79,7 @@ def _train_step_temp_bytes(remat: str, memory_optimized: bool) -> int:
     return compiled.memory_analysis().temp_size_in_bytes
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU's scheduler option")
 def test_remat_shrinks_the_train_step_with_the_memory_optimized_schedule():
     # XLA's buffer assignment, not a measurement: with the scheduler train_lib picks on CPU each

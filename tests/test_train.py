@@ -26,19 +26,11 @@ from test_report import check_page
 from tdcnet_jax import checkpoints
 from tdcnet_jax.evaluation import per_image
 
+pytestmark = pytest.mark.slow  # train.py end to end, as a user runs it
+
 REPO = pathlib.Path(__file__).resolve().parents[1]
-TINY = [
-    "--config", str(REPO / "configs" / "synthetic.py"),
-    "--config.model.embed_dim=8", "--config.model.branches.swin.depths=1,1,1,1",
-    "--config.model.branches.swin.num_heads=1,1,1,1", "--config.model.branches.swin.window_size=4",
-    "--config.model.decoder_features=16", "--config.model.branches.cnn.stem_features=8",
-    "--config.model.branches.cnn.blocks_per_stage=1,1,1,1",
-    "--config.data.image_size=32,48", "--config.data.num_workers=0",
-    "--config.data.val_fraction=0.2", "--config.batch_size=4", "--config.eval_batch_size=4",
-    "--config.num_epochs=5", "--config.optim.lr_milestones=3,4",
-    "--config.log_every_steps=1", "--config.checkpoint_every_steps=2",
-    "--config.num_eval_pictures=1",
-]
+# The smoke-run variant of the main job (configs/synthetic.py's VARIANTS["tiny"]).
+TINY = ["--config", f"{REPO / 'configs' / 'synthetic.py'}:tiny"]
 
 
 @pytest.fixture(scope="module")

@@ -155,6 +155,7 @@ def _tiny_folder(root):
                 depth=np.where(mask, 0, gt).astype(np.uint16), depth_gt=gt, mask=mask)
 
 
+@pytest.mark.slow
 def test_trainer_init_from_three_steps_and_resume_wins(tmp_path, source, capsys):
     from configs import default
     from tdcnet_jax.training import trainer
