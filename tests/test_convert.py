@@ -11,6 +11,7 @@ import pytest
 
 from tdcnet_jax import checkpoints
 from tdcnet_jax.checkpoints import convert
+from tdcnet_jax.commands import convert as convert_command
 
 CASE = "seed1_96x128_b2"
 
@@ -38,7 +39,7 @@ def test_official_torch_file_converts_through_the_cli_and_reproduces_the_output(
     torch.save({"epoch": 3, "model_state_dict": {k: torch.from_numpy(v) for k, v in
                                                  fixture_arrays["state_dict"].items()}}, ckpt)
     out_dir = tmp_path / "converted"
-    assert convert.main(["--torch", str(ckpt), "--out", str(out_dir)]) == 0
+    assert convert_command.main(["--torch", str(ckpt), "--out", str(out_dir)]) == 0
 
     model, variables, config = checkpoints.load(out_dir)
     assert config["data"] == {"image_size": [240, 320], "depth_min": 0.0, "depth_max": 10.0,
@@ -48,8 +49,8 @@ def test_official_torch_file_converts_through_the_cli_and_reproduces_the_output(
     assert _rel(out, fixture_arrays["out"]) < 1e-4
 
     # A second conversion into the same folder is refused unless forced.
-    assert convert.main(["--torch", str(ckpt), "--out", str(out_dir)]) == 2
-    assert convert.main(["--torch", str(ckpt), "--out", str(out_dir), "--force"]) == 0
+    assert convert_command.main(["--torch", str(ckpt), "--out", str(out_dir)]) == 2
+    assert convert_command.main(["--torch", str(ckpt), "--out", str(out_dir), "--force"]) == 0
 
 
 def test_bare_state_dict_pth_and_npz_and_7z(tmp_path, fixture_arrays, torch_module):

@@ -23,7 +23,7 @@ from flax import struct
 from test_data_builders import H, W, _mask, _rgb, write_transcg
 
 from tdcnet_jax import checkpoints
-from tdcnet_jax.checkpoints import convert
+from tdcnet_jax.commands import convert as convert_command
 from tdcnet_jax.configs import validation
 from tdcnet_jax.data import files, layouts, prepare
 from tdcnet_jax.data.cleargrasp import ClearGrasp
@@ -231,7 +231,7 @@ def test_convert_refuses_each_bad_file_in_one_line_and_writes_nothing(tmp_path, 
     for name, expected in cases.items():
         out = tmp_path / f"out_{name}"
         capsys.readouterr()
-        assert convert.main(["--torch", str(tmp_path / name), "--out", str(out)]) == 2, name
+        assert convert_command.main(["--torch", str(tmp_path / name), "--out", str(out)]) == 2, name
         err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
         assert len(err) == 1 and err[0].startswith("error: "), (name, err)
         assert str(tmp_path / name) in err[0] and expected in err[0], (name, err)
@@ -256,7 +256,7 @@ def test_convert_checks_its_output_before_reading(tmp_path, capsys):
         cases[str(locked / "out")] = "cannot write in"
     for out, expected in cases.items():
         capsys.readouterr()
-        assert convert.main(["--torch", str(source), "--out", out]) == 2
+        assert convert_command.main(["--torch", str(source), "--out", out]) == 2
         err = capsys.readouterr().err
         assert expected in err and "does not exist" not in err, (out, err)
     assert (occupied / "model").is_dir()  # an occupied --out is left as it was

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 import pytest
 
+from tdcnet_jax.commands import prepare as prepare_command
 from tdcnet_jax.data import layouts
 from tdcnet_jax.data.synthetic import render as sr
 from tdcnet_jax.data.synthetic import scenes as sc
@@ -434,12 +435,12 @@ def test_training_loader_reads_the_synthetic_split(prepared):
 
 
 def test_second_prepare_does_nothing_and_other_arguments_are_refused(prepared, capsys):
-    from tdcnet_jax.data import prepare, synthetic  # noqa: PLC0415
+    from tdcnet_jax.data import synthetic  # noqa: PLC0415
 
     data_dir, path, _ = prepared
     folder = data_dir / "synthetic_transparent"
     before = {p: p.stat().st_mtime_ns for p in folder.rglob("*") if p.is_file()}
-    assert prepare.main(["--dataset", "synthetic", "--data_dir", os.fspath(data_dir),
+    assert prepare_command.main(["--dataset", "synthetic", "--data_dir", os.fspath(data_dir),
                          "--num_scenes", "4", "--seed", "3"]) == 0
     assert "nothing to do" in capsys.readouterr().out
     assert {p: p.stat().st_mtime_ns for p in folder.rglob("*") if p.is_file()} == before

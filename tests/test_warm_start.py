@@ -11,6 +11,7 @@ from conftest import TINY_MODEL
 from flax import traverse_util
 
 from tdcnet_jax import checkpoints
+from tdcnet_jax.commands import convert as convert_command
 from tdcnet_jax.models import abstract_variables, create_model, model_config_dict
 from tdcnet_jax.training import warm_start
 
@@ -119,11 +120,10 @@ def test_a_path_that_is_no_checkpoint_is_refused(tmp_path):
 
 def test_converted_official_checkpoint_at_step_0_and_a_mismatched_config(tmp_path,
                                                                           ref_cases_dir):
-    from tdcnet_jax.checkpoints import convert
 
     out = tmp_path / "official"
-    assert convert.main(["--torch", str(ref_cases_dir / "seed1_96x128_b2" / "state_dict.npz"),
-                         "--out", str(out)]) == 0
+    state_dict = ref_cases_dir / "seed1_96x128_b2" / "state_dict.npz"
+    assert convert_command.main(["--torch", str(state_dict), "--out", str(out)]) == 0
     _, converted, _ = checkpoints.load(out)
     state, report = warm_start.warm_start_state(create_model(), optax.adamw(1e-4),
                                                 jax.random.PRNGKey(0), (96, 128), out)
