@@ -9,7 +9,8 @@ it with ``tdcnet_jax.predict.ros_bags.complete_bag`` and a ``DepthCompleter`` (r
 ``--model`` architecture at its 240 x 320 / 96 x 128 input; throughput does not depend on the
 weights' values), after a warm-up call so that compilation is not timed. Prints frames/s of the
 whole bag pass and of the model calls alone on the same frames (the difference is bag reading,
-decoding, resizing and writing), with the load average.
+decoding, resizing and writing), with the load average; the last line is the JSON line of
+``tdcnet_jax.runtime.benchmarking.emit`` (benchmark ``bag_throughput``) with these figures.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from tdcnet_jax.data.synthetic import scenes as sc
 from tdcnet_jax.data.synthetic import sensor as ss
 from tdcnet_jax.models import abstract_variables, create_model, model_config_dict
 from tdcnet_jax.predict import DepthCompleter, ros_bags
-from tdcnet_jax.runtime import host_memory
+from tdcnet_jax.runtime import benchmarking, host_memory
 
 MODELS = {
     "official": (dict(), (240, 320)),
@@ -121,13 +122,19 @@ def main() -> None:
             chunk = metres[i:i + args.batch_size]
             complete([m[0] for m in chunk], [m[1] for m in chunk])
         model_s = time.perf_counter() - start
-        summary = ros_bags.complete_bag(complete, src, tmp / ("out.bag" if args.ros == 1 else "out"),
-                                    batch_size=args.batch_size, log=lambda s: None)
+        dst = tmp / ("out.bag" if args.ros == 1 else "out")
+        summary = ros_bags.complete_bag(complete, src, dst, batch_size=args.batch_size,
+                                        log=lambda s: None)
     print(f"load average {os.getloadavg()}; {args.model} model at {image_size[1]}x"
           f"{image_size[0]}, frames {hw[1]}x{hw[0]}, ROS {args.ros}, batch {args.batch_size}")
     print(f"bag: {summary.pairs} frames in {summary.seconds:.2f} s = "
           f"{summary.frames_per_second:.2f} frames/s (read, decode, complete, write)")
     print(f"model calls alone: {len(metres) / model_s:.2f} frames/s")
+    benchmarking.emit("bag_throughput", {
+        "model": args.model, "model_size": list(image_size), "frame_size": list(hw),
+        "ros": args.ros, "batch_size": args.batch_size, "frames": summary.pairs,
+        "bag_s": summary.seconds, "bag_frames_per_s": summary.frames_per_second,
+        "model_frames_per_s": len(metres) / model_s})
 
 
 if __name__ == "__main__":

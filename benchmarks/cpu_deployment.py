@@ -15,30 +15,30 @@ All run the same weights (the official model's random init, converted) at 240x32
   prepared tensors (eval, no_grad, all CPU threads).
 
 Prints the median ms per batch after warm-up and each row's ratio to the official bf16 row; the
-last line is a JSON summary. OpenVINO's error against the JAX output is printed as a check.
+last line is the JSON line of ``tdcnet_jax.runtime.benchmarking.emit`` (benchmark
+``cpu_deployment``) with the summary. OpenVINO's error against the JAX output is printed as a
+check.
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
-import json
 import os
 import pathlib
-import sys
 import tempfile
 
 import numpy as np
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from inference import make_inputs, time_calls  # noqa: E402
-from official_torch import DEFAULT_OFFICIAL_REPO, official_model_class  # noqa: E402
+from tdcnet_jax.batch import example_batch
+from tdcnet_jax.runtime import benchmarking
+from tdcnet_jax.runtime.benchmarking import DEFAULT_OFFICIAL_REPO, official_model_class
 
 CAMERA_HW = (480, 640)
 
 
 def median_ms(fn, warmup, iters) -> float:
-    return 1e3 * float(np.median(time_calls(fn, warmup, iters)))
+    return benchmarking.time_calls(fn, warmup, iters).median_ms
 
 
 def camera_frames(batch: int, seed: int = 0):
@@ -113,7 +113,8 @@ def main():
     rows: dict[str, dict[int, float]] = {}
 
     def one_batch(batch: int) -> None:
-        rgb, depth = make_inputs(batch, *hw)
+        example = example_batch(batch, *hw)
+        rgb, depth = example["rgb"], example["depth"]
         rgb_j, depth_j = jax.device_put(rgb), jax.device_put(depth)
         ref = None
         for name, options in jax_options.items():
@@ -163,8 +164,8 @@ def main():
         cells = "  ".join(f"b{b}: {ms:8.1f} ms ({base[b] / ms:4.2f}x)" for b, ms in
                           by_batch.items())
         print(f"{name:36s} {cells}")
-    print(json.dumps({"size": list(hw), "camera": list(CAMERA_HW), "threads": threads,
-                      "ms_per_batch": rows}))
+    benchmarking.emit("cpu_deployment", {"size": list(hw), "camera": list(CAMERA_HW),
+                                         "threads": threads, "ms_per_batch": rows})
 
 
 if __name__ == "__main__":

@@ -4,28 +4,28 @@
 
 For each of (float32, bfloat16) x (train step, eval forward) a fresh process (so that each peak
 memory figure is its own) builds the default TDCNet with ``config.model.dtype`` set, compiles the
-jitted step (``steps.make_train_step`` / ``make_eval_step``, the project's compiler options)
-on synthetic data, runs warm-up steps and times the median. Prints img/s, the median step, the
-compile time, XLA's temp buffer size, and the peak memory: the device's ``peak_bytes_in_use``
-where the backend reports it (GPU, TPU), the process's peak RSS otherwise. The last line is a JSON
-object of all figures. Runs on whatever JAX's default backend is (``JAX_PLATFORMS`` picks).
+jitted train step (``steps.make_train_step``) or the eval-mode forward that evaluation and
+predict run (``inference.make_forward_fn``; the evaluator sums its metrics on the host), with the
+project's compiler options, on synthetic data, runs warm-up steps and times the median. Prints
+img/s, the median step, the compile time, XLA's temp buffer size, and the peak memory: the
+device's ``peak_bytes_in_use`` where the backend reports it (GPU, TPU), the process's peak RSS
+otherwise. The last line is the JSON line of ``tdcnet_jax.runtime.benchmarking.emit``
+(benchmark ``device_throughput``) with all figures. Runs on whatever JAX's default backend is
+(``JAX_PLATFORMS`` picks).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import pathlib
 import subprocess
 import sys
 import time
 
 import numpy as np
 
-REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO_ROOT))
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from train_step import peak_rss_mib, synthetic_batch, xla_memory_mib  # noqa: E402
+from tdcnet_jax.batch import example_batch
+from tdcnet_jax.runtime import benchmarking
 
 
 def measure(mode: str, dtype: str, args) -> dict:
@@ -34,7 +34,8 @@ def measure(mode: str, dtype: str, args) -> dict:
     host_memory.retain_freed_memory()
     import jax
 
-    from configs.default import get_config
+    from tdcnet_jax import inference
+    from tdcnet_jax.configs.default import get_config
     from tdcnet_jax.models import create_model
     from tdcnet_jax.runtime import sharding
     from tdcnet_jax.training import schedules, steps
@@ -48,7 +49,7 @@ def measure(mode: str, dtype: str, args) -> dict:
     sharding.check_batch_size(args.batch, mesh)
     state = steps.create_train_state(model, tx, jax.random.PRNGKey(0),
                                          (args.height, args.width), lr_fn=lr_fn, mesh=mesh)
-    batch = sharding.host_to_global(synthetic_batch(args.batch, args.height, args.width), mesh)
+    batch = sharding.host_to_global(example_batch(args.batch, args.height, args.width), mesh)
     beta = np.float32(config.loss.alpha)
     if mode == "train":
         step = steps.make_train_step(config.loss, mesh=mesh)
@@ -60,29 +61,28 @@ def measure(mode: str, dtype: str, args) -> dict:
             float(out["loss"])  # waits for the step
             return state
     else:
-        step = steps.make_eval_step(config.loss, mesh=mesh)
+        forward = inference.make_forward_fn(model, mesh=mesh)
+        variables = {"params": state.params, "batch_stats": state.batch_stats}
         t0 = time.perf_counter()
-        compiled = step.lower(state, batch).compile()
+        compiled = forward.jitted.lower(variables, batch["rgb"], batch["depth"]).compile()
 
         def run(state):
-            pred, _ = compiled(state, batch)
-            pred.block_until_ready()
+            compiled(variables, batch["rgb"], batch["depth"]).block_until_ready()
             return state
     compile_s = time.perf_counter() - t0
-    times = []
-    for i in range(args.warmup + args.steps):
-        t0 = time.perf_counter()
+
+    def one_step():
+        nonlocal state
         state = run(state)
-        if i >= args.warmup:
-            times.append(time.perf_counter() - t0)
-    median = float(np.median(times))
+
+    median = benchmarking.time_calls(one_step, args.warmup, args.steps).median
     result = dict(mode=mode, dtype=dtype, img_per_s=args.batch / median, step_ms=1e3 * median,
-                  compile_s=compile_s, xla_memory_mib=xla_memory_mib(compiled),
+                  compile_s=compile_s, xla_memory_mib=benchmarking.xla_memory_mib(compiled),
                   device=jax.devices()[0].device_kind, devices=jax.device_count(),
-                  platform=jax.default_backend(), peak_rss_mib=peak_rss_mib())
-    stats = jax.devices()[0].memory_stats() or {}
-    if "peak_bytes_in_use" in stats:
-        result["peak_device_mib"] = stats["peak_bytes_in_use"] / 2**20
+                  platform=jax.default_backend(), peak_rss_mib=benchmarking.peak_rss_mib())
+    device_peak = benchmarking.device_peak_mib()
+    if device_peak is not None:
+        result["peak_device_mib"] = device_peak
     return result
 
 
@@ -115,8 +115,8 @@ def main() -> None:
                   f"({r['step_ms']:.1f} ms/step), compile {r['compile_s']:.0f} s, XLA temp "
                   f"{r['xla_memory_mib'].get('temp', float('nan')):.0f} MiB, {peak}",
                   flush=True)
-    print(json.dumps(dict(batch=args.batch, size=[args.height, args.width], remat=args.remat,
-                          rows=rows)))
+    benchmarking.emit("device_throughput", dict(batch=args.batch, size=[args.height, args.width],
+                                                remat=args.remat, rows=rows))
 
 
 if __name__ == "__main__":

@@ -15,6 +15,9 @@ Stages (each resumable; ``--stage`` runs one):
 - ``report``: test RMSE etc. on the small set's test split of (a) the pre-trained model as is,
   (b) the fine-tuned one, (c) the one from scratch, beside the raw-depth and inpainting
   baselines; printed and written to ``OUT/report.json``.
+
+The last line is the JSON line of ``tdcnet_jax.runtime.benchmarking.emit`` (benchmark
+``finetune_sensor_shift``): the stages run, the frames written (``data``) and the report.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from tdcnet_jax.configs import synthetic as synthetic_config
 from tdcnet_jax.data import layouts
 from tdcnet_jax.data.synthetic import scenes as sc
 from tdcnet_jax.data.synthetic import sensor as ss
+from tdcnet_jax.runtime import benchmarking
 
 RENDER_HW = (240, 320)
 SENSORS = {s.name.lower(): s for s in ss.SENSORS}
@@ -73,10 +77,12 @@ def base_config(args, folder: pathlib.Path, tfds_dir: pathlib.Path):
 
 
 def train(config, workdir: pathlib.Path, init_from: str = "") -> dict:
+    """Trains (or resumes) in workdir; returns the steps done and to do (for the JSON line)."""
     from tdcnet_jax.training import trainer  # noqa: PLC0415
 
     config.init_from = init_from
-    return trainer.train_and_evaluate(config, workdir)
+    summary = trainer.train_and_evaluate(config, workdir)
+    return {"step": summary.get("step"), "total_steps": summary.get("total_steps")}
 
 
 def evaluate(ckpt: pathlib.Path, config, out: pathlib.Path) -> dict:
@@ -84,7 +90,7 @@ def evaluate(ckpt: pathlib.Path, config, out: pathlib.Path) -> dict:
 
     ev = evaluation.evaluate_checkpoint(ckpt, config.data, splits="rgbd_folder:test",
                                         out_dir=out, num_pictures=0)
-    return json.loads(ev.results_path.read_text())
+    return evaluation.read_results(ev.results_path)
 
 
 def main() -> None:
@@ -112,9 +118,11 @@ def main() -> None:
     host_memory.retain_freed_memory()
     stages = (["data", "pretrain", "finetune", "scratch", "report"] if args.stage == "all"
               else [args.stage])
+    figures = {"stages": stages}
     if "data" in stages:
         n_pre = write_sensor_set(pre_dir, SENSORS[args.pre_sensor], args.pre_scenes, seed=0)
         n_ft = write_sensor_set(ft_dir, SENSORS[args.ft_sensor], args.ft_scenes, seed=1)
+        figures["data"] = {args.pre_sensor: n_pre, args.ft_sensor: n_ft}
         print(f"data: {n_pre} {args.pre_sensor} frames in {pre_dir}, {n_ft} {args.ft_sensor} "
               f"frames in {ft_dir}", flush=True)
     pre_cfg = base_config(args, pre_dir, out / "tfds_pre")
@@ -126,26 +134,30 @@ def main() -> None:
     ft_cfg.num_epochs = args.ft_epochs
     ft_cfg.optim.lr_milestones = (args.ft_epochs + 1,)
     if "pretrain" in stages:
-        train(pre_cfg, out / "pretrain")
+        figures["pretrain"] = train(pre_cfg, out / "pretrain")
     if "finetune" in stages:
         cfg = ft_cfg.copy_and_resolve_references()
         cfg.optim.lr = args.ft_lr
         if args.ft_beta is not None:
             cfg.loss.beta_mode, cfg.loss.alpha = "fixed", args.ft_beta
-        train(cfg, out / f"finetune{args.tag}", init_from=os.fspath(out / "pretrain"))
+        figures["finetune"] = train(cfg, out / f"finetune{args.tag}",
+                                    init_from=os.fspath(out / "pretrain"))
     if "scratch" in stages:
-        train(ft_cfg.copy_and_resolve_references(), out / "scratch")
+        figures["scratch"] = train(ft_cfg.copy_and_resolve_references(), out / "scratch")
     if "report" in stages:
+        from tdcnet_jax import evaluation  # noqa: PLC0415
+
         rows = {"pretrained_as_is": evaluate(out / "pretrain", ft_cfg, out / "eval_pretrained")}
         for folder in sorted(out.glob("finetune*")) + [out / "scratch"]:
-            if (folder / "results.json").is_file():
-                rows[folder.name] = json.loads((folder / "results.json").read_text())
+            if (folder / evaluation.RESULTS_FILE).is_file():
+                rows[folder.name] = evaluation.read_results(folder / evaluation.RESULTS_FILE)
         report = {}
         for name, res in rows.items():
-            split = res["rgbd_folder:test"]
-            report[name] = {"step": res.get("step"), **{k: split["model"][k] for k in
-                                                       ("rmse", "rel", "mae", "delta_1.05",
-                                                        "delta_1.10", "delta_1.25")}}
+            split = evaluation.sets_of(res)["rgbd_folder:test"]
+            report[name] = {"step": res[evaluation.META].get("step"),
+                            **{k: split["model"][k] for k in
+                               ("rmse", "rel", "mae", "delta_1.05", "delta_1.10",
+                                "delta_1.25")}}
             for base in ("raw_depth", "inpainted_raw_depth"):
                 if base in split:
                     report[f"baseline_{base}"] = {k: split[base][k] for k in
@@ -158,6 +170,10 @@ def main() -> None:
                   f"d1.25 {r['delta_1.25']:.1f}")
         print(f"frames: pre-training {n_frames(pre_dir)}, fine-tuning set {n_frames(ft_dir)} "
               f"(test split: {split['num_images']} images)")
+        figures["report"] = report
+        figures["frames"] = {"pretraining": n_frames(pre_dir), "finetuning": n_frames(ft_dir),
+                             "test_images": split["num_images"]}
+    benchmarking.emit("finetune_sensor_shift", figures)
 
 
 def n_frames(folder: pathlib.Path) -> int:

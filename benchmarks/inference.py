@@ -1,22 +1,19 @@
 """Eval-forward throughput of the full TDCNet against the official PyTorch model, same machine.
 
     python benchmarks/inference.py [--batch_sizes 1 8] [--height 240 --width 320]
-                                   [--dtype float32|bfloat16] [--official_repo PATH|''] [--json]
+                                   [--dtype float32|bfloat16] [--official_repo PATH|'']
 
 Both run the same weights (the official model's random init, converted) on the same inputs. Prints,
 per batch size, the median ms per batch and img/s after warm-up (block_until_ready), the compile
 time, XLA's memory analysis of the compiled forward and the process's peak RSS; then the same
-timing for PyTorch (eval mode, no_grad, all CPU threads). The last line is a JSON summary.
+timing for PyTorch (eval mode, no_grad, all CPU threads). The last line is the JSON line of
+``tdcnet_jax.runtime.benchmarking.emit`` (benchmark ``inference``) with the summary.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import pathlib
-import resource
-import sys
 import time
 
 import jax
@@ -26,31 +23,18 @@ import numpy as np
 from tdcnet_jax.batch import example_batch
 from tdcnet_jax.checkpoints.convert import from_torch_state_dict
 from tdcnet_jax.models import TDCNet
-from tdcnet_jax.runtime import compiler_options
-
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from official_torch import DEFAULT_OFFICIAL_REPO, official_model_class  # noqa: E402
-
-
-def peak_rss_mib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+from tdcnet_jax.runtime import benchmarking, compiler_options
+from tdcnet_jax.runtime.benchmarking import (
+    DEFAULT_OFFICIAL_REPO,
+    official_model_class,
+    peak_rss_mib,
+)
 
 
 def make_inputs(batch: int, h: int, w: int, seed: int = 0):
     """The model inputs of a ``tdcnet_jax.batch.example_batch``: (B, H, W, 3), (B, H, W)."""
     example = example_batch(batch, h, w, seed=seed)
     return example["rgb"], example["depth"]
-
-
-def time_calls(fn, warmup: int, iters: int) -> list[float]:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(iters):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return times
 
 
 def bench_jax(variables, batch, args) -> dict:
@@ -62,18 +46,17 @@ def bench_jax(variables, batch, args) -> dict:
     t0 = time.perf_counter()
     compiled = forward.lower(variables, rgb, depth).compile()
     compile_s = time.perf_counter() - t0
-    times = time_calls(lambda: compiled(variables, rgb, depth).block_until_ready(),
-                       args.warmup, args.iters)
-    median = float(np.median(times))
+    median = benchmarking.time_calls(lambda: compiled(variables, rgb, depth).block_until_ready(),
+                                     args.warmup, args.iters).median
     result = {"batch": batch, "median_ms": 1e3 * median, "img_per_s": batch / median,
               "compile_s": compile_s}
     mem = compiled.memory_analysis()
     if mem is not None:
         result["xla_temp_mib"] = mem.temp_size_in_bytes / 2**20
         result["xla_args_out_mib"] = (mem.argument_size_in_bytes + mem.output_size_in_bytes) / 2**20
-    stats = jax.devices()[0].memory_stats() or {}
-    if "peak_bytes_in_use" in stats:
-        result["device_peak_mib"] = stats["peak_bytes_in_use"] / 2**20
+    device_peak = benchmarking.device_peak_mib()
+    if device_peak is not None:
+        result["device_peak_mib"] = device_peak
     result["peak_rss_mib"] = peak_rss_mib()
     return result
 
@@ -89,8 +72,7 @@ def bench_torch(torch_model, batch, args) -> dict:
         with torch.no_grad():
             torch_model(rgb_t, depth_t)
 
-    times = time_calls(run, args.warmup, args.iters)
-    median = float(np.median(times))
+    median = benchmarking.time_calls(run, args.warmup, args.iters).median
     return {"batch": batch, "median_ms": 1e3 * median, "img_per_s": batch / median,
             "peak_rss_mib": peak_rss_mib()}
 
@@ -106,8 +88,7 @@ def main():
     p.add_argument("--official_repo", default=DEFAULT_OFFICIAL_REPO,
                    help="official TDCNet checkout or bare mirror; '' skips the PyTorch baseline")
     args = p.parse_args()
-    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), "
-          f"{os.cpu_count()} CPUs, jax {jax.__version__}")
+    print(benchmarking.describe(benchmarking.machine()), flush=True)
 
     torch_model = None
     if args.official_repo and os.path.exists(args.official_repo):
@@ -146,7 +127,7 @@ def main():
                   f"{r['img_per_s']:.2f} img/s, peak RSS {r['peak_rss_mib']:.0f} MiB")
         for j, t in zip(summary["jax"], summary["torch"]):
             print(f"speed-up batch {j['batch']}: {j['img_per_s'] / t['img_per_s']:.2f}x")
-    print(json.dumps(summary))
+    benchmarking.emit("inference", summary)
 
 
 if __name__ == "__main__":

@@ -4,7 +4,9 @@ Writes synthetic 1280 x 720 frames in the TransCG layout to a temporary folder (
 fields with sensor-like noise, so PNG sizes are of the order of real frames), prepares them as
 ``transcg/native`` and ``transcg/resized``, and times the training loader (flips + RGB jitter and
 noise with p 0.8, optionally the depth augmentation) over ``--workers`` grain processes. Prints
-samples/s and the train steps/s of batch ``--batch_size`` that this feeds.
+samples/s and the train steps/s of batch ``--batch_size`` that this feeds; the last line is the
+JSON line of ``tdcnet_jax.runtime.benchmarking.emit`` (benchmark ``input_pipeline``) with these
+figures.
 
     python benchmarks/input_pipeline.py [--frames 48] [--batches 12] [--workers 2]
 """
@@ -14,17 +16,15 @@ from __future__ import annotations
 import argparse
 import os
 import pathlib
-import sys
 import tempfile
 import time
 
 import cv2
 import numpy as np
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
-
-from configs.default import get_config  # noqa: E402
-from tdcnet_jax.data import layouts, pipeline, prepare  # noqa: E402
+from tdcnet_jax.configs.default import get_config
+from tdcnet_jax.data import layouts, pipeline, prepare
+from tdcnet_jax.runtime import benchmarking
 
 NATIVE_HW = (720, 1280)
 
@@ -79,15 +79,16 @@ def time_loader(data_dir: str, store_resized: bool, args) -> float:
     cfg.use_depth_aug = args.depth_aug
     loader = pipeline.make_train_loader(cfg, args.batch_size, 0, num_epochs=1000,
                                         process_index=0, process_count=1)
-    for _ in range(args.warmup):  # worker start-up and the first batches
-        next(loader)
-    start = time.perf_counter()
-    for _ in range(args.batches):
-        batch = next(loader)
-    elapsed = time.perf_counter() - start
+    last = {}
+
+    def next_batch():
+        last["batch"] = next(loader)
+
+    # Warm-up: worker start-up and the first batches.
+    timing = benchmarking.time_calls(next_batch, args.warmup, args.batches)
     loader.close()
-    assert batch["rgb"].shape == (args.batch_size, 240, 320, 3)
-    return args.batches * args.batch_size / elapsed
+    assert last["batch"]["rgb"].shape == (args.batch_size, 240, 320, 3)
+    return args.batches * args.batch_size / timing.total
 
 
 def per_sample_ms(data_dir: str, config: str, n: int) -> tuple[float, float]:
@@ -117,21 +118,28 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--depth_aug", action="store_true", help="also the depth augmentation")
     args = parser.parse_args()
+    figures = {"frames": args.frames, "batch_size": args.batch_size, "workers": args.workers,
+               "depth_aug": args.depth_aug, "prepare": {}, "per_sample_ms": {},
+               "loader_samples_per_s": {}, "loader_train_steps_per_s": {}}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = pathlib.Path(tmp)
         t = time.perf_counter()
         write_dataset(tmp / "src", args.frames)
-        print(f"wrote {args.frames} frames of 1280x720 ({folder_mb(tmp / 'src') / args.frames:.2f}"
-              f" MB/frame on disk) in {time.perf_counter() - t:.1f} s")
+        figures["write_s"] = time.perf_counter() - t
+        figures["source_mb_per_frame"] = folder_mb(tmp / "src") / args.frames
+        print(f"wrote {args.frames} frames of 1280x720 ({figures['source_mb_per_frame']:.2f}"
+              f" MB/frame on disk) in {figures['write_s']:.1f} s")
         for config in ("native", "resized"):
             t = time.perf_counter()
             prepare.prepare("transcg", manual_dir=tmp / "src", data_dir=tmp / "tfds",
                             config=config, num_threads=2)
+            seconds = time.perf_counter() - t
             size = folder_mb(tmp / "tfds" / "transcg" / config) / args.frames
-            print(f"prepared transcg/{config}: {time.perf_counter() - t:.1f} s, "
-                  f"{size:.2f} MB/example")
+            figures["prepare"][config] = {"seconds": seconds, "mb_per_example": size}
+            print(f"prepared transcg/{config}: {seconds:.1f} s, {size:.2f} MB/example")
         for config in ("native", "resized"):
             read, process = per_sample_ms(str(tmp / "tfds"), config, 16)
+            figures["per_sample_ms"][config] = {"read_decode": read, "preprocess_augment": process}
             print(f"one process, per sample from {config:7s}: read + decode {read:5.1f} ms, "
                   f"preprocess + augment {process:5.1f} ms")
         print(f"loader: batch {args.batch_size}, {args.workers} worker processes, flips + RGB "
@@ -139,10 +147,14 @@ def main() -> None:
               f"output 240x320")
         for config, resized in (("native 1280x720", False), ("resized 320x240", True)):
             rate = time_loader(str(tmp / "tfds"), resized, args)
+            storage = "resized" if resized else "native"
+            figures["loader_samples_per_s"][storage] = rate
+            figures["loader_train_steps_per_s"][storage] = rate / args.batch_size
             print(f"  from {config:16s}: {rate:7.1f} samples/s = {rate / args.batch_size:5.2f}"
                   f" train steps/s of batch {args.batch_size}")
         print(f"load average (1, 5, 15 min) at the end: {os.getloadavg()}, "
               f"{os.cpu_count()} CPUs")
+    benchmarking.emit("input_pipeline", figures)
 
 
 if __name__ == "__main__":

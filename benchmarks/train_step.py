@@ -1,13 +1,14 @@
 """Throughput of one full training step: forward in train mode, loss, backward, AdamW.
 
-    python benchmarks/train_step.py --batch 8 --height 240 --width 320 --json [--dtype bfloat16]
+    python benchmarks/train_step.py --batch 8 --height 240 --width 320 [--dtype bfloat16]
 
 Times the default (official-size) TDCNet's jitted ``steps`` step on synthetic data and
 prints the median img/s after warm-up, the compile time and the peak memory. When torch is
 installed and ``--official_repo`` points at a checkout or bare git mirror of the official
 TDCNet repository, the same step of the official PyTorch model (built at run time from that
 repository's ``models/*.py``; nothing of it is copied here) is timed in the same run, for a
-same-machine ratio. The last line printed is a JSON object with ``img_per_s``.
+same-machine ratio. The last line printed is the JSON line of
+``tdcnet_jax.runtime.benchmarking.emit`` (benchmark ``train_step``), its figures with ``img_per_s``.
 
 Each measurement runs in its own fresh process, one after the other: JAX as train.py runs it
 (``tdcnet_jax.runtime.host_memory.retain_freed_memory()``; ``--jax_malloc default`` leaves glibc and
@@ -35,58 +36,22 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import pathlib
 import platform
-import resource
 import subprocess
 import sys
 import time
 
 import numpy as np
 
-REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO_ROOT))
-
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from official_torch import DEFAULT_OFFICIAL_REPO as DEFAULT_OFFICIAL  # noqa: E402
-from official_torch import official_model_class  # noqa: E402
-
-from tdcnet_jax.batch import example_batch  # noqa: E402
+from tdcnet_jax.batch import example_batch
+from tdcnet_jax.runtime import benchmarking
+from tdcnet_jax.runtime.benchmarking import DEFAULT_OFFICIAL_REPO as DEFAULT_OFFICIAL
+from tdcnet_jax.runtime.benchmarking import official_model_class, peak_rss_mib
 
 
-def peak_rss_mib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
-
-
-def xla_memory_mib(compiled) -> dict:
-    """XLA's buffer assignment of the compiled step (``memory_analysis()``), in MiB."""
-    mem = compiled.memory_analysis()
-    if mem is None:
-        return {}
-    fields = ("argument_size_in_bytes", "output_size_in_bytes", "alias_size_in_bytes",
-              "temp_size_in_bytes", "generated_code_size_in_bytes")
-    return {f.replace("_size_in_bytes", ""): round(getattr(mem, f) / 2**20, 1) for f in fields
-            if hasattr(mem, f)}
-
-
-def current_rss_mib() -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    return float("nan")
-
-
-def faults_and_system_s() -> np.ndarray:
-    """[minor page faults, system CPU seconds] of this process so far."""
-    usage = resource.getrusage(resource.RUSAGE_SELF)
-    return np.array([usage.ru_minflt, usage.ru_stime])
-
-
-def per_step_median(step_usage: list) -> tuple[float, float]:
-    """Median minor page faults and system CPU seconds of the timed steps (their usage diffs)."""
-    faults, system_s = np.median(np.array(step_usage), axis=0)
-    return float(faults), round(float(system_s), 3)
+def per_step_usage(timing: benchmarking.Timing) -> tuple[float, float]:
+    """Median minor page faults and system CPU seconds of the timed steps."""
+    return timing.median_minor_page_faults, round(timing.median_system_s, 3)
 
 
 def bench_jax(args) -> dict:
@@ -95,7 +60,7 @@ def bench_jax(args) -> dict:
     retained = args.jax_malloc == "retain" and host_memory.retain_freed_memory()
     import jax
 
-    from configs.default import get_config
+    from tdcnet_jax.configs.default import get_config
     from tdcnet_jax.models import create_model
     from tdcnet_jax.runtime import compiler_options, sharding
     from tdcnet_jax.training import schedules, steps
@@ -137,40 +102,39 @@ def bench_jax(args) -> dict:
     t0 = time.perf_counter()
     compiled = step.jitted.lower(state, batch, beta).compile()
     compile_s = time.perf_counter() - t0
-    xla_memory = xla_memory_mib(compiled)
-    rss_after_compile = current_rss_mib()
+    xla_memory = benchmarking.xla_memory_mib(compiled)
+    rss_after_compile = benchmarking.current_rss_mib()
     if args.compile_only:
         return dict(compile_s=compile_s, xla_memory_mib=xla_memory, remat=args.remat,
                     peak_rss_mib=peak_rss_mib(), device=str(jax.devices()[0].device_kind),
                     devices=jax.device_count(), xla_options=xla_options, img_per_s=None,
                     jax_host_memory_retained=bool(retained))
     peak_before_steps = peak_rss_mib()
-    times, losses, step_usage = [], [], []
-    for i in range(args.warmup + args.steps):
-        usage = faults_and_system_s()
-        t0 = time.perf_counter()
+    losses = []
+
+    def one_step():
+        nonlocal state
         state, out = compiled(state, batch, beta)
-        loss = float(out["loss"])  # waits for the step
-        if i >= args.warmup:
-            times.append(time.perf_counter() - t0)
-            step_usage.append(faults_and_system_s() - usage)
-        losses.append(loss)
-    median = float(np.median(times))
-    step_faults, step_system_s = per_step_median(step_usage)
+        losses.append(float(out["loss"]))  # waits for the step
+
+    timing = benchmarking.time_calls(one_step, args.warmup, args.steps, usage=True)
+    median = timing.median
+    step_faults, step_system_s = per_step_usage(timing)
     result = dict(img_per_s=args.batch / median, step_s_median=median,
-                  step_s_all=[round(t, 4) for t in times], compile_s=compile_s, init_s=init_s,
+                  step_s_all=[round(t, 4) for t in timing.seconds], compile_s=compile_s,
+                  init_s=init_s,
                   params=int(n_params), losses=[round(x, 5) for x in losses],
                   peak_rss_mib=peak_rss_mib(), device=str(jax.devices()[0].device_kind),
                   jax_host_memory_retained=bool(retained),
-                  minor_page_faults=int(faults_and_system_s()[0]),
+                  minor_page_faults=int(benchmarking.process_usage()[0]),
                   step_minor_page_faults=step_faults, step_system_s=step_system_s,
                   platform=jax.default_backend(), devices=jax.device_count(),
                   xla_options=xla_options, xla_memory_mib=xla_memory, remat=args.remat,
                   rss_after_compile_mib=rss_after_compile,
                   peak_rss_before_steps_mib=peak_before_steps)
-    stats = jax.devices()[0].memory_stats() or {}
-    if "peak_bytes_in_use" in stats:
-        result["peak_device_mib"] = stats["peak_bytes_in_use"] / 2**20
+    device_peak = benchmarking.device_peak_mib()
+    if device_peak is not None:
+        result["peak_device_mib"] = device_peak
     if args.profile:
         with jax.profiler.trace(args.profile):
             for _ in range(2):
@@ -181,7 +145,8 @@ def bench_jax(args) -> dict:
 
 
 def _torch_smooth_loss(torch, pred, gt, k, mask):
-    """The smooth loss of tdcnet_jax.objective.losses (docs/protocol.md 2b) written in torch, for timing."""
+    """The smooth loss of tdcnet_jax.objective.losses (docs/protocol.md 2b) written in torch,
+    for timing."""
     b, h, w = pred.shape
     u = torch.arange(w, dtype=pred.dtype).view(1, 1, w)
     v = torch.arange(h, dtype=pred.dtype).view(1, h, 1)
@@ -218,10 +183,9 @@ def bench_torch(args) -> dict:
     depth, gt = torch.from_numpy(nb["depth"]), torch.from_numpy(nb["depth_gt"])
     k = torch.from_numpy(nb["intrinsics"])
     mask, dilated = torch.from_numpy(nb["loss_mask"]), torch.from_numpy(nb["loss_mask_dilated"])
-    times, losses, step_usage = [], [], []
-    for i in range(args.torch_warmup + args.torch_steps):
-        usage = faults_and_system_s()
-        t0 = time.perf_counter()
+    losses = []
+
+    def one_step():
         opt.zero_grad()
         pred = model(rgb, depth).view(args.batch, args.height, args.width)
         loss = ((pred - gt) ** 2)[mask].mean() + 0.1 * _torch_smooth_loss(torch, pred, gt, k,
@@ -229,14 +193,13 @@ def bench_torch(args) -> dict:
         loss.backward()
         opt.step()
         losses.append(float(loss.detach()))
-        if i >= args.torch_warmup:
-            times.append(time.perf_counter() - t0)
-            step_usage.append(faults_and_system_s() - usage)
-    median = float(np.median(times))
-    step_faults, step_system_s = per_step_median(step_usage)
+
+    timing = benchmarking.time_calls(one_step, args.torch_warmup, args.torch_steps, usage=True)
+    median = timing.median
+    step_faults, step_system_s = per_step_usage(timing)
     figures = dict(img_per_s=args.batch / median, step_s_median=median,
                    step_minor_page_faults=step_faults, step_system_s=step_system_s,
-                   step_s_all=[round(t, 4) for t in times], version=torch.__version__,
+                   step_s_all=[round(t, 4) for t in timing.seconds], version=torch.__version__,
                    threads=torch.get_num_threads(), losses=[round(x, 5) for x in losses],
                    host_memory_retained=bool(retained), peak_rss_mib=peak_rss_mib())
     return {f"{args.child}_{key}": value for key, value in figures.items()}  # "torch_img_per_s"
@@ -283,7 +246,8 @@ def main() -> None:
     p.add_argument("--torch_malloc", default="default", choices=["default", "both"],
                    help="both: also time torch with host_memory.keep_freed_heap()")
     p.add_argument("--profile", default="", help="write a jax.profiler trace of 2 steps here")
-    p.add_argument("--json", action="store_true", help="end with one JSON line of all figures")
+    p.add_argument("--json", action="store_true",
+                   help="no effect: the last line is always the JSON line of all figures")
     p.add_argument("--child", default="", choices=["", "jax", "torch", "torch_retain"],
                    help=argparse.SUPPRESS)
     args = p.parse_args()
@@ -302,8 +266,7 @@ def main() -> None:
           f"{result['xla_memory_mib']}", flush=True)
     if args.compile_only:
         print(f"compile {result['compile_s']:.1f} s, peak RSS {result['peak_rss_mib']:.0f} MiB")
-        if args.json:
-            print(json.dumps(result))
+        benchmarking.emit("train_step", result)
         return
     print(f"jax  {result['device']} x{result['devices']} {args.dtype}: "
           f"{result['img_per_s']:.3f} img/s (median step {result['step_s_median']:.3f} s), "
@@ -332,8 +295,7 @@ def main() -> None:
                       f"{result[prefix + 'step_minor_page_faults']:.0f} page faults and "
                       f"{result[prefix + 'step_system_s']:.2f} s system time); jax / {kind} = "
                       f"{ratio:.2f}", flush=True)
-    if args.json:
-        print(json.dumps(result))
+    benchmarking.emit("train_step", result)
 
 
 if __name__ == "__main__":
