@@ -131,11 +131,10 @@ def test_predict_path_imports_no_training_library_when_they_are_installed(train_
 
 def test_wheel_with_train_has_the_commands_and_every_config_by_name(train_bin, tmp_path):
     for command in ("tdcnet-train", "tdcnet-evaluate", "tdcnet-predict", "tdcnet-convert",
-                    "tdcnet-prepare"):
+                    "tdcnet-prepare", "tdcnet-export"):
         proc = subprocess.run([str(train_bin / command), "--help"], cwd=tmp_path, text=True,
                               capture_output=True, timeout=300, env=clean_env())
-        # absl's --help (train, evaluate) exits with status 1, argparse's with 0.
-        assert proc.returncode in (0, 1), (command, proc.stderr)
+        assert proc.returncode == 0, (command, proc.stderr)
         assert "usage" in proc.stdout.lower() or "flags" in proc.stdout.lower(), command
         if command == "tdcnet-evaluate":
             assert "--ckpt" in proc.stdout and "--config" in proc.stdout

@@ -501,8 +501,9 @@ def test_cli_exit_status_in_a_subprocess(ckpt, frame, tmp_path):
 
 def test_importing_predict_loads_no_data_or_logging_stack():
     # A user who only completes frames needs neither the dataset machinery nor the trainer's
-    # logging: importing the API must not pay for them.
-    heavy = ("tensorflow_datasets", "grain", "tensorboardX", "h5py")
+    # logging, nor the exporter's onnx (the [export] extra): importing the API must not pay for
+    # them.
+    heavy = ("tensorflow_datasets", "grain", "tensorboardX", "h5py", "onnx")
     out = subprocess.run(
         [sys.executable, "-c", "import sys, tdcnet_jax.predict, tdcnet_jax.commands.predict; "
          f"print([m for m in {heavy!r} if m in sys.modules])"],
