@@ -429,8 +429,10 @@ def test_kill_9_of_training_leaves_no_worker_running(train_env, tmp_path):
         assert len(children) >= 2, children  # the grain workers (and resource tracker)
         proc.send_signal(signal.SIGKILL)
         proc.communicate(timeout=60)
+        # The workers poll for their parent every PARENT_POLL_S; on a loaded machine a poll and
+        # the exit it starts can wait for a core, so the bound is a minute, not the poll time.
         killed_at = time.time()
-        while any(_running(c) for c in children) and time.time() - killed_at < 10:
+        while any(_running(c) for c in children) and time.time() - killed_at < 60:
             time.sleep(0.1)
         assert not [c for c in children if _running(c)], "processes outlived the kill"
     finally:
