@@ -33,11 +33,16 @@ SELECTION_METRIC = "rmse"  # lower is better; what checkpoint selection compares
 ERROR_MAX = set_outputs.ERROR_MAX
 
 
-def _get(config: Any, key: str, default: Any = None) -> Any:
+def config_field(config: Any, key: str, default: Any = None) -> Any:
+    """``config[key]`` of a ConfigDict, dict or object; ``default`` when the config, the key
+    or its value is missing."""
+    if config is None:
+        return default
     try:
-        return config.get(key, default)
+        value = config.get(key, default)
     except AttributeError:
-        return getattr(config, key, default)
+        value = getattr(config, key, default)
+    return default if value is None else value
 
 
 def _round_up(n: int, multiple: int) -> int:
@@ -107,8 +112,8 @@ class Evaluator:
         with ``data_config`` (``config.data``; for a checkpoint ``eval_data_config``)."""
         specs = sources.parse_eval_specs(specs) if isinstance(specs, str) else list(specs)
         loaders = make_test_loaders(data_config, specs, batch_size, mesh=mesh)
-        return cls(model, loaders, depth_norm=float(_get(data_config, "depth_norm", 1.0)),
-                   mesh=mesh, **kwargs)
+        depth_norm = float(config_field(data_config, "depth_norm", 1.0))
+        return cls(model, loaders, depth_norm=depth_norm, mesh=mesh, **kwargs)
 
     @classmethod
     def for_validation(cls, model, data_config: Any, batch_size: int, *,
@@ -118,7 +123,7 @@ class Evaluator:
         model only (no baselines, no pictures): the set is named ``VALIDATION``."""
         loader = pipeline.make_val_loader(data_config, batch_size, mesh=mesh)
         return cls(model, {VALIDATION: loader}, protocol=protocol, mesh=mesh,
-                   depth_norm=float(_get(data_config, "depth_norm", 1.0)), methods=("model",))
+                   depth_norm=float(config_field(data_config, "depth_norm", 1.0)), methods=("model",))
 
     def run(self, variables: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
         def predict_fn(batch):

@@ -24,7 +24,7 @@ from tdcnet_jax import checkpoints
 from tdcnet_jax.data import files, prepare, sources
 from tdcnet_jax.errors import UserError
 from tdcnet_jax.evaluation import metrics, results
-from tdcnet_jax.evaluation.evaluator import Evaluator
+from tdcnet_jax.evaluation.evaluator import Evaluator, config_field
 from tdcnet_jax.evaluation.scoring import METHODS
 from tdcnet_jax.evaluation.set_outputs import PICTURES_FOLDER
 from tdcnet_jax.runtime import sharding
@@ -37,16 +37,6 @@ BASELINES = METHODS[1:]  # raw_depth, inpainted_raw_depth
 class EvaluationError(UserError):
     """Wrong use found before evaluating: bad split names, datasets not prepared, a checkpoint
     config without what evaluation needs. The message is one line and says what to do."""
-
-
-def _field(config: Any, key: str, default: Any = None) -> Any:
-    if config is None:
-        return default
-    try:
-        value = config.get(key, default)
-    except AttributeError:
-        value = getattr(config, key, default)
-    return default if value is None else value
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,17 +66,17 @@ class EvalSettings:
         ``eval_protocol``, ``eval_baselines``, ``num_eval_pictures``, ``num_worst_pictures``,
         ``eval_batch_size`` (a checkpoint's stored config as well; missing fields take the
         defaults). ``given``: values that win over the config's (None: not given)."""
-        data = _field(config, "data", {})
-        baselines = _field(config, "eval_baselines", ",".join(BASELINES))
+        data = config_field(config, "data", {})
+        baselines = config_field(config, "eval_baselines", ",".join(BASELINES))
         if isinstance(baselines, str):
             baselines = tuple(b.strip() for b in baselines.split(",") if b.strip())
         fields = {
-            "splits": _field(data, "eval", ""),
-            "protocol": _field(config, "eval_protocol", "official"),
+            "splits": config_field(data, "eval", ""),
+            "protocol": config_field(config, "eval_protocol", "official"),
             "baselines": tuple(baselines),
-            "num_pictures": int(_field(config, "num_eval_pictures", 4)),
-            "num_worst": int(_field(config, "num_worst_pictures", 4)),
-            "batch_size": int(_field(config, "eval_batch_size", DEFAULT_EVAL_BATCH)),
+            "num_pictures": int(config_field(config, "num_eval_pictures", 4)),
+            "num_worst": int(config_field(config, "num_worst_pictures", 4)),
+            "batch_size": int(config_field(config, "eval_batch_size", DEFAULT_EVAL_BATCH)),
         }
         fields.update({k: v for k, v in given.items() if v is not None})
         settings = cls(**fields)
