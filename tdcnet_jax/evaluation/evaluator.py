@@ -122,8 +122,9 @@ class Evaluator:
         """On the validation slice of the training sets (``pipeline.make_val_loader``), the
         model only (no baselines, no pictures): the set is named ``VALIDATION``."""
         loader = pipeline.make_val_loader(data_config, batch_size, mesh=mesh)
+        depth_norm = float(config_field(data_config, "depth_norm", 1.0))
         return cls(model, {VALIDATION: loader}, protocol=protocol, mesh=mesh,
-                   depth_norm=float(config_field(data_config, "depth_norm", 1.0)), methods=("model",))
+                   depth_norm=depth_norm, methods=("model",))
 
     def run(self, variables: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
         def predict_fn(batch):
