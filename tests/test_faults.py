@@ -24,6 +24,7 @@ from test_data_builders import H, W, _mask, _rgb, write_transcg
 
 from tdcnet_jax import checkpoints
 from tdcnet_jax.commands import convert as convert_command
+from tdcnet_jax.commands import prepare as prepare_command
 from tdcnet_jax.configs import validation
 from tdcnet_jax.data import files, layouts, prepare
 from tdcnet_jax.data.cleargrasp import ClearGrasp
@@ -532,7 +533,7 @@ def test_prepare_refuses_other_synthetic_settings_in_one_line(synthetic_tfds, tm
             (["--data_dir", str(tmp_path / "zero"), "--num_scenes", "0"],
              "--num_scenes 0: expected an integer >= 1")):
         capsys.readouterr()
-        assert prepare.main(["--dataset", "synthetic", *argv]) == 2
+        assert prepare_command.main(["--dataset", "synthetic", *argv]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error: ") and expected in err[0], err
     assert sorted(p.name for p in (synthetic_tfds / "synthetic_transparent").rglob("*")) == before
