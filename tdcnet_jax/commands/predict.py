@@ -6,6 +6,7 @@
     python -m tdcnet_jax.predict --ckpt DIR --bag recording.bag --out completed.bag
     python -m tdcnet_jax.predict --backend openvino --precision bf16 --ckpt exported/model.onnx \\
         --rgb A.png --depth B.png --out C.png
+    python -m tdcnet_jax.predict --backend onnxruntime --ckpt exported --rgb A.png ...
 
 Inputs as in ``tdcnet_jax.predict.frames``. Every input is read and checked before anything is
 written; bad input ends with one ``error: ...`` line and exit status 2
@@ -43,7 +44,10 @@ read): ``--ckpt`` is then a model exported by ``python -m tdcnet_jax.export`` (t
 folder holding ``model.onnx``), run by OpenVINO on the CPU at ``--precision`` f32 (default) or
 bf16 (the CPU's bf16 units, AMX or AVX512-BF16, where it has them). ``--precision`` is OpenVINO's
 inference precision only: with ``--backend jax`` it is refused, as the JAX model computes in the
-checkpoint's own ``model.dtype``. The backend and the precision that ran are printed.
+checkpoint's own ``model.dtype``. ``--backend onnxruntime`` (every mode; the ``[onnxruntime]``
+extra, or ``onnxruntime-gpu``) runs the same exported model with ONNX Runtime on its TensorRT or
+CUDA execution provider where installed, else the CPU, in f32 only (``--precision bf16`` is
+refused). The backend, its ONNX Runtime provider and the precision that ran are printed.
 
 The module, top to bottom: ``PredictOptions`` (one typed field per flag) and ``parse_options``,
 which makes them once from the command line; the checks made before any work (the backend,
@@ -67,7 +71,7 @@ from tdcnet_jax import checkpoints
 from tdcnet_jax.commands import cli
 from tdcnet_jax.data import camera, preprocess
 from tdcnet_jax.evaluation import visualize
-from tdcnet_jax.export import openvino_runtime
+from tdcnet_jax.export import onnxruntime_runtime, openvino_runtime
 from tdcnet_jax.predict import (
     EXPORTED_NAME,
     DepthCompleter,
@@ -86,11 +90,12 @@ from tdcnet_jax.predict.frames import (
 )
 from tdcnet_jax.runtime import host_memory, progress
 
-Backend = Literal["jax", "openvino"]
-Precision = Literal["f32", "bf16"]  # OpenVINO's INFERENCE_PRECISION_HINT
+Backend = Literal["jax", "openvino", "onnxruntime"]
+Precision = Literal["f32", "bf16"]  # OpenVINO's INFERENCE_PRECISION_HINT (ONNX Runtime: f32)
 PlyUpsampling = Literal["nearest", "edge_aware"]
 OutEncoding = Literal["32FC1", "16UC1"]
 BACKENDS: tuple[str, ...] = get_args(Backend)
+RUNTIMES = {"openvino": openvino_runtime, "onnxruntime": onnxruntime_runtime}  # exported models
 PRECISIONS: tuple[str, ...] = get_args(Precision)
 PLY_UPSAMPLINGS: tuple[str, ...] = get_args(PlyUpsampling)
 OUT_ENCODINGS: tuple[str, ...] = get_args(OutEncoding)
@@ -153,18 +158,22 @@ def parse_options(argv: Sequence[str] | None) -> PredictOptions:
                     "input), a colourised preview beside it and, with --intrinsics, a .ply.")
     parser.add_argument("--ckpt", required=True,
                         help="model checkpoint, checkpoints/ folder or training workdir; with "
-                             "--backend openvino the exported model (.onnx file or a folder "
-                             "holding model.onnx)")
+                             "--backend openvino or onnxruntime the exported model (.onnx file "
+                             "or a folder holding model.onnx)")
     parser.add_argument("--step", type=int, default=None,
                         help="training step (default latest; --backend jax)")
     parser.add_argument("--backend", default="jax", choices=BACKENDS,
                         help="jax (default): the checkpoint run by JAX; openvino: a model "
                              "exported by python -m tdcnet_jax.export, run by OpenVINO on the "
-                             "CPU (needs the [openvino] extra)")
+                             "CPU (needs the [openvino] extra); onnxruntime: the same exported "
+                             "model run by ONNX Runtime, on its TensorRT or CUDA provider where "
+                             "installed (onnxruntime-gpu), else the CPU (the [onnxruntime] "
+                             "extra), f32 only")
     parser.add_argument("--precision", default=None, choices=PRECISIONS,
                         help="OpenVINO's inference precision, --backend openvino only: f32 "
                              "(default, the JAX model's numbers) or bf16 (the CPU's bf16 units, "
-                             "AMX or AVX512-BF16: faster, less precise)")
+                             "AMX or AVX512-BF16: faster, less precise); --backend onnxruntime "
+                             "runs f32 only")
     parser.add_argument("--rgb", help="colour image (8-bit, 3 channels) or folder")
     parser.add_argument("--depth",
                         help="raw depth registered to the colour image: 16-bit PNG in sensor "
@@ -234,9 +243,12 @@ def parse_options(argv: Sequence[str] | None) -> PredictOptions:
         parser.error(f"--precision {args.precision} is OpenVINO's inference precision: give it "
                      f"with --backend openvino (the JAX backend computes in the checkpoint's "
                      f"model.dtype)")
-    if args.backend == "openvino" and args.step is not None:
-        parser.error("--step picks a training step of a JAX checkpoint; an exported model "
-                     "(--backend openvino) holds one set of weights")
+    if args.backend == "onnxruntime" and args.precision not in (None, "f32"):
+        parser.error(f"--precision {args.precision}: --backend onnxruntime runs f32 only; "
+                     f"--backend openvino runs {args.precision}")
+    if args.backend != "jax" and args.step is not None:
+        parser.error(f"--step picks a training step of a JAX checkpoint; an exported model "
+                     f"(--backend {args.backend}) holds one set of weights")
     return PredictOptions(
         ckpt=args.ckpt, out=pathlib.Path(args.out), step=args.step, backend=args.backend,
         precision=args.precision, compile_cache=args.compile_cache, batch_size=args.batch_size,
@@ -274,21 +286,23 @@ def _metres_range(flag: str, text: str | None, *,
 # ---- the checks before any work: the backend, the frames to read, every output
 
 def check_backend(backend: Backend, ckpt: str) -> None:
-    """What --backend needs, before any input is read or output written: openvino installed
-    and --ckpt an exported model; jax: --ckpt not an .onnx file (a folder may hold both)."""
+    """What --backend needs, before any input is read or output written: openvino (or
+    onnxruntime) installed and --ckpt an exported model; jax: --ckpt not an .onnx file (a
+    folder may hold both)."""
     exported = _exported_file(ckpt)
     if backend == "jax":
         if exported is not None and not pathlib.Path(ckpt).is_dir():
             raise InputError(f"--ckpt {ckpt}: an exported model; run it with --backend "
-                             f"openvino, or give the checkpoint it came from")
+                             f"openvino (or onnxruntime), or give the checkpoint it came from")
         return
-    if not openvino_runtime.available():
-        raise InputError(openvino_runtime.MISSING)
+    runtime = RUNTIMES[backend]
+    if not runtime.available():
+        raise InputError(runtime.MISSING)
     if exported is None:
         path = pathlib.Path(ckpt)
         what = (f"no {EXPORTED_NAME} in this folder" if path.is_dir() else
                 "not an .onnx file" if path.exists() else "no such file or folder")
-        raise InputError(f"--ckpt {ckpt}: {what}; --backend openvino runs a model "
+        raise InputError(f"--ckpt {ckpt}: {what}; --backend {backend} runs a model "
                          f"exported by python -m tdcnet_jax.export --ckpt CHECKPOINT --out "
                          f"exported/{EXPORTED_NAME}")
 
@@ -318,9 +332,9 @@ def load_completer(backend: Backend, ckpt: str, step: int | None,
     if backend == "jax":
         return DepthCompleter.from_checkpoint(ckpt, step)
     try:
-        return DepthCompleter.from_checkpoint(_exported_file(ckpt), backend="openvino",
+        return DepthCompleter.from_checkpoint(_exported_file(ckpt), backend=backend,
                                               precision=precision or "f32")
-    except (FileNotFoundError, ValueError) as e:  # OpenVINOModel's one-line messages
+    except (FileNotFoundError, ValueError) as e:  # the runtimes' one-line messages
         raise InputError(str(e)) from None
 
 
@@ -338,6 +352,12 @@ def _warm(completer: DepthCompleter, batch_size: int, precision: Precision | Non
     asked = precision or "f32"
     ran = completer.precision
     source = f"--precision {precision}" if precision else "the default"
+    if completer.backend == "onnxruntime":
+        main, *fallback = completer.providers
+        also = f", falling back to {', '.join(fallback)}" if fallback else ""
+        print(f"backend onnxruntime on {main}, precision {ran} ({source}{also}; "
+              f"{_exported_file(ckpt)})", flush=True)
+        return
     note = "" if ran == asked else f"; {asked} asked, this CPU has no {asked} units"
     print(f"backend openvino on the CPU, precision {ran} ({source}{note}; "
           f"{_exported_file(ckpt)})", flush=True)

@@ -4,11 +4,14 @@
     graph            the small graph builder it uses
     onnx_file        a checkpoint as one self-describing .onnx file (``export_checkpoint``)
     openvino_runtime the exported model under OpenVINO (``DepthCompleter(backend="openvino")``)
+    onnxruntime_runtime  the same under ONNX Runtime, TensorRT / CUDA / CPU execution providers
+                     (``DepthCompleter(backend="onnxruntime")``)
 
     python -m tdcnet_jax.export --ckpt DIR --out model.onnx
 
 Exporting needs the ``onnx`` package (``pip install 'tdcnet_jax[export]'``); running an exported
-model needs only OpenVINO, so ``tdcnet_to_onnx`` is loaded on first use, not on import.
+model needs only OpenVINO or ONNX Runtime, so ``tdcnet_to_onnx`` is loaded on first use, not on
+import.
 """
 
 from __future__ import annotations

@@ -23,7 +23,9 @@ runs a model exported by ``python -m tdcnet_jax.export`` (``path``: the .onnx fi
 holding ``model.onnx``) with OpenVINO (``tdcnet_jax.export.openvino_runtime``; ``precision`` "bf16"
 uses the CPU's bf16 units), with the same steps around it; the image size, depth range and
 depth_norm come from the exported file. On the command line: ``--backend openvino --precision
-bf16``.
+bf16``. ``backend="onnxruntime"`` runs the same file with ONNX Runtime
+(``tdcnet_jax.export.onnxruntime_runtime``: the TensorRT or CUDA execution provider where
+onnxruntime-gpu has them, else the CPU; f32 only; ``providers=[...]`` forces a list).
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ import numpy as np
 from tdcnet_jax import checkpoints, inference
 from tdcnet_jax.data import camera, preprocess
 from tdcnet_jax.errors import UserError
-from tdcnet_jax.export import openvino_runtime
+from tdcnet_jax.export import onnxruntime_runtime, openvino_runtime
 from tdcnet_jax.predict.frames import Frame, InputError, prepare_frame
 
 __all__ = ["DepthCompleter", "Frame", "InputError", "completer_options"]
@@ -52,6 +54,8 @@ def completer_options(checkpoint_config: Mapping[str, Any], where: str) -> dict:
 
 
 EXPORTED_NAME = "model.onnx"  # what an exported model's folder holds
+BACKENDS = ("jax", "openvino", "onnxruntime")
+EXPORTED_BACKENDS = ("openvino", "onnxruntime")  # what runs an exported model
 
 
 def exported_file(path) -> pathlib.Path:
@@ -80,29 +84,48 @@ class DepthCompleter:
         self.depth_range = (float(depth_min), float(depth_max))
         self.depth_norm = float(depth_norm)
         self._forward = inference.make_forward_fn(model, depth_norm=self.depth_norm)
-        self._runner = None  # an OpenVINOModel in place of the JAX forward (from_exported)
+        self._runner = None  # an exported model's runner in place of the JAX forward
+        self._backend = "jax"
 
     @classmethod
     def from_checkpoint(cls, path, step: int | None = None, *, backend: str = "jax",
-                        precision: str = "auto") -> DepthCompleter:
+                        precision: str = "auto",
+                        providers: Sequence[str] | None = None) -> DepthCompleter:
         """From a model checkpoint, a ``checkpoints/`` folder or a training workdir
-        (``backend="jax"``), or from an exported model (``backend="openvino"``, see
-        ``from_exported``; ``precision`` applies to it only)."""
-        if backend == "openvino":
+        (``backend="jax"``), or from an exported model (``backend="openvino"`` or
+        ``"onnxruntime"``, see ``from_exported``; ``precision`` and ``providers`` apply to
+        them only)."""
+        if backend in EXPORTED_BACKENDS:
             if step is not None:
                 raise UserError("step: an exported model holds one set of weights")
-            return cls.from_exported(path, precision)
+            return cls.from_exported(path, precision, backend=backend, providers=providers)
         if backend != "jax":
-            raise UserError(f"backend {backend!r}; expected 'jax' or 'openvino'")
+            raise UserError(f"backend {backend!r}; expected one of {BACKENDS}")
+        if providers is not None:
+            raise UserError("providers: ONNX Runtime's execution providers, for "
+                            "backend='onnxruntime' only")
         model, variables, config = checkpoints.load(path, step)
         return cls(model, variables, **completer_options(config, str(path)))
 
     @classmethod
-    def from_exported(cls, path, precision: str = "auto") -> DepthCompleter:
+    def from_exported(cls, path, precision: str = "auto", *, backend: str = "openvino",
+                      providers: Sequence[str] | None = None) -> DepthCompleter:
         """An exported model (``python -m tdcnet_jax.export``: the .onnx file or a folder
-        holding ``model.onnx``) run by OpenVINO; precision "f32", "bf16" or "auto"."""
+        holding ``model.onnx``) run by OpenVINO (precision "f32", "bf16" or "auto") or by ONNX
+        Runtime (``backend="onnxruntime"``: precision "f32" or "auto", which is f32;
+        ``providers`` forces ONNX Runtime's execution providers, default TensorRT, CUDA, CPU
+        as installed)."""
         file = exported_file(path)
-        runner = openvino_runtime.OpenVINOModel(file, precision)
+        if backend == "onnxruntime":
+            runner = onnxruntime_runtime.OnnxRuntimeModel(file, precision, providers)
+        elif backend == "openvino":
+            if providers is not None:
+                raise UserError("providers: ONNX Runtime's execution providers, for "
+                                "backend='onnxruntime' only")
+            runner = openvino_runtime.OpenVINOModel(file, precision)
+        else:
+            raise UserError(f"backend {backend!r}; an exported model runs with one of "
+                            f"{EXPORTED_BACKENDS}")
         meta = runner.metadata
         missing = [k for k in ("depth_min", "depth_max", "depth_norm") if k not in meta]
         if missing:
@@ -115,18 +138,25 @@ class DepthCompleter:
         self.depth_range = (float(meta["depth_min"]), float(meta["depth_max"]))
         self.depth_norm = float(meta["depth_norm"])
         self._runner = runner
+        self._backend = backend
         return self
 
     @property
     def backend(self) -> str:
-        """What runs the model: "jax" or "openvino"."""
-        return "jax" if self._runner is None else "openvino"
+        """What runs the model: "jax", "openvino" or "onnxruntime"."""
+        return self._backend
+
+    @property
+    def providers(self) -> list[str]:
+        """ONNX Runtime's execution providers the session uses, first the main one (e.g.
+        ["CUDAExecutionProvider", "CPUExecutionProvider"]); [] for the other backends."""
+        return list(getattr(self._runner, "providers", []))
 
     @property
     def precision(self) -> str:
         """The precision the model computes in: OpenVINO's choice for the CPU (compiling the
-        model for batch 1 if nothing is compiled yet), or the JAX model's dtype; "f32", "bf16"
-        or "f16"."""
+        model for batch 1 if nothing is compiled yet), ONNX Runtime's f32, or the JAX model's
+        dtype; "f32", "bf16" or "f16"."""
         if self._runner is not None:
             return self._runner.execution_precision
         name = jnp.dtype(getattr(self.model, "dtype", jnp.float32)).name
