@@ -30,6 +30,12 @@ scale of integer depth only: float depth (EXR, float .npy/.tiff) is metres unles
 (``width``/``height``, ...) that differs from the frames' is scaled to them when the aspect
 ratio is the same (one line says so) and refused otherwise.
 
+Folders and bags run as a pipeline (``tdcnet_jax.predict.pipelined``, ``PIPELINE_DEPTH``
+batches deep): the next frames are read and decoded, and the last ones written, while the model
+runs; the outputs, their order and the lines printed are the one-at-a-time loop's. Each frame's
+files are written under temporary names and renamed once all are written, so an error leaves
+the frames before it whole and nothing of the one it stopped at.
+
 ``--bag IN --out OUT``: a ROS 1 (.bag) or ROS 2 (folder) bag of colour and depth images is
 completed into a new bag of the same kind (``tdcnet_jax.predict.ros_bags``; needs the ``[ros]``
 extra).
@@ -54,6 +60,7 @@ plain arguments, never the options.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import pathlib
 import sys
@@ -84,6 +91,7 @@ from tdcnet_jax.predict.frames import (
     hw_text,
     parse_camera,
 )
+from tdcnet_jax.predict.pipelined import atomic_path, pipelined
 from tdcnet_jax.runtime import host_memory, progress
 
 Backend = Literal["jax", "openvino"]
@@ -94,6 +102,7 @@ BACKENDS: tuple[str, ...] = get_args(Backend)
 PRECISIONS: tuple[str, ...] = get_args(Precision)
 PLY_UPSAMPLINGS: tuple[str, ...] = get_args(PlyUpsampling)
 OUT_ENCODINGS: tuple[str, ...] = get_args(OutEncoding)
+PIPELINE_DEPTH = 2  # batches read ahead of the model and written behind it (0: one at a time)
 
 
 # ---- the options
@@ -390,29 +399,37 @@ def run_frames(options: PredictOptions, cache: pathlib.Path | None) -> None:
     _warm(completer, options.batch_size, options.precision, options.ckpt, cache)
     said: set = set()
     batch_size, keep_measured = options.batch_size, options.keep_measured
+
+    def read(chunk: list[frame_files.Job]) -> tuple[list, list[tuple[Frame, str]]]:
+        return chunk, [frame_files.load_frame(job, scales, depth_range, options.color_order)
+                       for job in chunk]
+
+    def compute(read_: tuple[list, list[tuple[Frame, str]]]) -> tuple[list, list, list]:
+        chunk, loaded = read_
+        return chunk, loaded, completer.predict_frames([f for f, _ in loaded], batch_size)
+
+    def write(done: tuple[list, list, list]) -> None:
+        for job, (frame, source), p in zip(*done):
+            _say_scale(frame, source, said)
+            if frame.nonfinite:
+                print(f"{job.depth}: {frame.nonfinite} NaN/inf pixels read as missing depth")
+            depth = completer.finish(frame, p, keep_measured)
+            cloud = None
+            if cam is not None:
+                cloud = camera.point_cloud(
+                    completer.finish(frame, p, keep_measured, options.ply_upsampling),
+                    frame.rgb, ks[frame.hw], options.clip)
+            write_outputs(job, frame, depth, options.preview_range, cloud)
+            bar.write(f"{job.out}  ({hw_text(frame.hw)}, completed depth "
+                      f"{float(depth.min()):.3f}-{float(depth.max()):.3f} m)")
+            bar.update(1)
+
     # (no bar over the checks above: wrong input must end with its one error line alone)
     with progress.bar(total=len(jobs), desc="predict", unit="frame",
                       quiet=True if len(jobs) == 1 else None) as bar:
-        for start in range(0, len(jobs), batch_size):
-            chunk = jobs[start:start + batch_size]
-            loaded = [frame_files.load_frame(job, scales, depth_range, options.color_order)
-                      for job in chunk]
-            frames = [frame for frame, _ in loaded]
-            predictions = completer.predict_frames(frames, batch_size)
-            for job, (frame, source), p in zip(chunk, loaded, predictions):
-                _say_scale(frame, source, said)
-                if frame.nonfinite:
-                    print(f"{job.depth}: {frame.nonfinite} NaN/inf pixels read as missing depth")
-                depth = completer.finish(frame, p, keep_measured)
-                cloud = None
-                if cam is not None:
-                    cloud = camera.point_cloud(
-                        completer.finish(frame, p, keep_measured, options.ply_upsampling),
-                        frame.rgb, ks[frame.hw], options.clip)
-                write_outputs(job, frame, depth, options.preview_range, cloud)
-                bar.write(f"{job.out}  ({hw_text(frame.hw)}, completed depth "
-                          f"{float(depth.min()):.3f}-{float(depth.max()):.3f} m)")
-                bar.update(1)
+        # the next batch is read and the last one written while the model runs
+        pipelined([jobs[i:i + batch_size] for i in range(0, len(jobs), batch_size)],
+                  read, compute, write, depth=PIPELINE_DEPTH)
 
 
 def _say_scale(frame: Frame, source: str, said: set) -> None:
@@ -428,13 +445,21 @@ def _say_scale(frame: Frame, source: str, said: set) -> None:
 def write_outputs(job: frame_files.Job, frame: Frame, completed: np.ndarray,
                   preview_range: tuple[float, float] | None,
                   cloud: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
-    """Writes the frame's outputs; returns the preview's metadata (``preview_figure``)."""
-    visualize.write_png(job.out, preprocess.metres_to_units(completed, frame.unit))
-    np.save(job.npy, completed.astype(np.float32))
-    preview, info = visualize.preview_figure(frame.rgb, frame.depth, completed, preview_range)
-    visualize.write_png(job.preview, preview)
-    if cloud is not None:
-        camera.write_ply(job.ply, *cloud)
+    """Writes the frame's outputs; returns the preview's metadata (``preview_figure``).
+
+    Each file is written under a temporary name beside it, and all are renamed once every one
+    is written: an error leaves none of this frame's outputs (nor a partial file)."""
+    with contextlib.ExitStack() as files:
+        def tmp(path: pathlib.Path) -> pathlib.Path:
+            return files.enter_context(atomic_path(path))
+
+        visualize.write_png(tmp(job.out), preprocess.metres_to_units(completed, frame.unit))
+        np.save(tmp(job.npy), completed.astype(np.float32))
+        preview, info = visualize.preview_figure(frame.rgb, frame.depth, completed,
+                                                 preview_range)
+        visualize.write_png(tmp(job.preview), preview)
+        if cloud is not None:
+            camera.write_ply(tmp(job.ply), *cloud)
     return info
 
 
@@ -462,7 +487,7 @@ def run_bag(options: PredictOptions, cache: pathlib.Path | None) -> None:
             depth_topic=options.depth_topic, info_topic=options.info_topic,
             tolerance_s=options.tolerance, out_topic=options.out_topic,
             out_encoding=options.out_encoding, copy_input=options.copy_input,
-            depth_scale=scale, batch_size=options.batch_size)
+            depth_scale=scale, batch_size=options.batch_size, pipeline_depth=PIPELINE_DEPTH)
     except ros_bags.BagError as e:
         raise InputError(str(e)) from None
     if summary.missing_pixels:

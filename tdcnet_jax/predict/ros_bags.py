@@ -29,7 +29,7 @@ import dataclasses
 import os
 import pathlib
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -37,6 +37,7 @@ import numpy as np
 from tdcnet_jax.data import camera as cam
 from tdcnet_jax.data import preprocess
 from tdcnet_jax.errors import UserError
+from tdcnet_jax.predict.pipelined import pipelined
 
 IMAGE = "sensor_msgs/msg/Image"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
@@ -327,13 +328,16 @@ def complete_bag(complete: Callable[[list, list], list], src: str | os.PathLike,
                  tolerance_s: float = 0.02, out_topic: str | None = None,
                  out_encoding: str = "32FC1", copy_input: bool = False,
                  depth_scale: float | None = None, batch_size: int = 1,
-                 log: Callable[[str], None] = print) -> BagSummary:
+                 log: Callable[[str], None] = print, pipeline_depth: int = 2) -> BagSummary:
     """Completes every colour/depth pair of bag ``src`` into the new bag ``dst``.
 
     complete: ``(rgb list of (H, W, 3) uint8, depth list of (H, W) float32 metres, 0 =
     missing) -> list of (H, W) metres`` (e.g. a ``DepthCompleter`` with depth_scale 1).
     depth_scale: metres per unit of 16-bit depth (default 0.001, REP 118) or a factor for 32FC1.
     Raises BagError before writing anything when the input or the output is unusable.
+    pipeline_depth: batches read and decoded ahead of ``complete`` and encoded and written
+    behind it, on two threads (``pipelined``; 0: one after another on this thread). The output
+    bag is the same either way; on any error it is removed.
     """
     src, dst = pathlib.Path(src), pathlib.Path(dst)
     if out_encoding not in OUT_ENCODINGS:
@@ -381,75 +385,130 @@ def complete_bag(complete: Callable[[list, list], list], src: str | os.PathLike,
         start = time.perf_counter()
         summary = BagSummary(0, len(stamps["color"]), len(stamps["depth"]), 0, 0.0, dst,
                              out_topic)
-        writer = _writer(src, dst, reader)
-        writer.open()
+        out: dict[str, Any] = {}  # the writer and its connections, made on the writer thread
+
+        @contextlib.contextmanager
+        def writing():
+            writer = out["writer"] = _writer(src, dst, reader)
+            writer.open()
+            try:
+                out["copied"] = ({c.id: _copy_connection(writer, c, typestore, ros1)
+                                  for c in reader.connections} if copy_input else {})
+                out["image"] = writer.add_connection(out_topic, IMAGE, typestore=typestore)
+                out["info"] = (writer.add_connection(info_out, CAMERA_INFO, typestore=typestore)
+                               if infos else None)
+                yield
+            except BaseException:
+                with contextlib.suppress(Exception):
+                    writer.close()
+                raise
+            writer.close()
+
+        def compute(unit: _Unit) -> tuple[_Unit, list]:
+            if not unit.items:
+                return unit, []
+            return unit, complete([it["rgb"] for it in unit.items],
+                                  [it["depth"] for it in unit.items])
+
+        def write(done: tuple[_Unit, list]) -> None:
+            unit, outputs = done
+            writer = out["writer"]
+            for connection_id, record_time, raw in unit.copies:
+                writer.write(out["copied"][connection_id], record_time, raw)
+            for it, depth_m in zip(unit.items, outputs):
+                header = it["header"]
+                writer.write(out["image"], it["time"], serialize(
+                    encode_depth(image_type, header, depth_m, out_encoding), IMAGE))
+                if out["info"] is not None:
+                    k = int(np.argmin(np.abs(info_stamps - stamp_ns(header))))
+                    info = dataclasses.replace(infos[k][1], header=header)
+                    writer.write(out["info"], it["time"], serialize(info, CAMERA_INFO))
+                summary.pairs += 1
+
+        units = _units(reader, src, role_of, pair_of_color, pair_of_depth, depth_scale,
+                       batch_size, copy_input, summary)
         try:
-            copied = ({c.id: _copy_connection(writer, c, typestore, ros1)
-                       for c in reader.connections} if copy_input else {})
-            out_conn = writer.add_connection(out_topic, IMAGE, typestore=typestore)
-            info_conn = (writer.add_connection(info_out, CAMERA_INFO, typestore=typestore)
-                         if infos else None)
-            pending: dict[int, dict] = {}
-            ready: list[int] = []
-            counters = {"color": 0, "depth": 0}
-
-            def flush():
-                if not ready:
-                    return
-                items = [pending.pop(n) for n in ready]
-                ready.clear()
-                outputs = complete([it["rgb"] for it in items], [it["depth"] for it in items])
-                for it, depth_m in zip(items, outputs):
-                    header = it["header"]
-                    writer.write(out_conn, it["time"], serialize(
-                        encode_depth(image_type, header, depth_m, out_encoding), IMAGE))
-                    if info_conn is not None:
-                        k = int(np.argmin(np.abs(info_stamps - stamp_ns(header))))
-                        info = dataclasses.replace(infos[k][1], header=header)
-                        writer.write(info_conn, it["time"], serialize(info, CAMERA_INFO))
-                    summary.pairs += 1
-
-            for connection, record_time, raw in reader.messages():
-                if copy_input:
-                    writer.write(copied[connection.id], record_time, raw)
-                role = role_of.get(connection.id)
-                if role not in ("color", "depth"):
-                    continue
-                index = counters[role]
-                counters[role] += 1
-                n = (pair_of_color if role == "color" else pair_of_depth).get(index)
-                if n is None:
-                    continue
-                msg = reader.deserialize(raw, connection.msgtype)
-                where = f"{src} {connection.topic} message {index}"
-                item = pending.setdefault(n, {})
-                if role == "color":
-                    item["rgb"] = decode_color(msg, where)
-                else:
-                    item["depth"], bad = decode_depth(msg, where, depth_scale)
-                    summary.missing_pixels += bad
-                    item["header"], item["time"] = msg.header, record_time
-                if "rgb" in item and "depth" in item:
-                    if item["rgb"].shape[:2] != item["depth"].shape:
-                        raise BagError(
-                            f"{where}: depth {item['depth'].shape[1]}x{item['depth'].shape[0]}"
-                            f" differs from colour {item['rgb'].shape[1]}x"
-                            f"{item['rgb'].shape[0]}; record depth aligned to colour "
-                            f"(realsense-ros align_depth.enable:=true)")
-                    ready.append(n)
-                    if len(ready) >= batch_size:
-                        flush()
-            flush()
+            # reading and decoding run ahead of the model, encoding and writing behind it; the
+            # bag writer lives on the writer thread (rosbags writers, sqlite3, keep to one)
+            pipelined(units, _same, compute, write,
+                      depth=pipeline_depth, write_scope=writing)
         except BaseException:
-            with contextlib.suppress(Exception):
-                writer.close()
             _remove(dst)
             raise
-        writer.close()
         summary.seconds = time.perf_counter() - start
     finally:
         reader.close()
     return summary
+
+
+@dataclasses.dataclass
+class _Unit:
+    """What the bag loop hands on at once, in the order the plain loop wrote it: the input
+    messages to copy through, then a batch of decoded pairs (dicts: rgb, depth, header, time)."""
+
+    copies: list  # (connection id, record time, raw)
+    items: list
+
+
+COPY_BYTES = 64 << 20  # input messages held at most before they are handed on to be copied
+
+
+def _units(reader, src: pathlib.Path, role_of: dict, pair_of_color: dict, pair_of_depth: dict,
+           depth_scale: float | None, batch_size: int, copy_input: bool,
+           summary: BagSummary) -> Iterator[_Unit]:
+    """Reads and decodes the bag in record order: a unit per batch of ``batch_size`` complete
+    pairs (with the messages to copy up to the one that completed it), one of copies alone
+    whenever ``COPY_BYTES`` of them wait, and the rest last."""
+    pending: dict[int, dict] = {}
+    ready: list[int] = []
+    counters = {"color": 0, "depth": 0}
+    copies: list = []
+    copied_bytes = 0
+    for connection, record_time, raw in reader.messages():
+        if copy_input:
+            copies.append((connection.id, record_time, raw))
+            copied_bytes += len(raw)
+        role = role_of.get(connection.id)
+        n = None
+        if role in ("color", "depth"):
+            index = counters[role]
+            counters[role] += 1
+            n = (pair_of_color if role == "color" else pair_of_depth).get(index)
+        if n is not None and _decode_into(pending.setdefault(n, {}), role, reader, connection,
+                                          raw, record_time, f"{src} {connection.topic} "
+                                          f"message {index}", depth_scale, summary):
+            ready.append(n)
+            if len(ready) >= batch_size:
+                yield _Unit(copies, [pending.pop(m) for m in ready])
+                copies, copied_bytes, ready = [], 0, []
+        if copied_bytes >= COPY_BYTES:
+            yield _Unit(copies, [])
+            copies, copied_bytes = [], 0
+    yield _Unit(copies, [pending.pop(m) for m in ready])
+
+
+def _decode_into(item: dict, role: str, reader, connection, raw, record_time: int, where: str,
+                 depth_scale: float | None, summary: BagSummary) -> bool:
+    """Decodes one paired message into its pair's ``item``; True once the pair is complete."""
+    msg = reader.deserialize(raw, connection.msgtype)
+    if role == "color":
+        item["rgb"] = decode_color(msg, where)
+    else:
+        item["depth"], bad = decode_depth(msg, where, depth_scale)
+        summary.missing_pixels += bad
+        item["header"], item["time"] = msg.header, record_time
+    if "rgb" not in item or "depth" not in item:
+        return False
+    if item["rgb"].shape[:2] != item["depth"].shape:
+        raise BagError(f"{where}: depth {item['depth'].shape[1]}x{item['depth'].shape[0]} "
+                       f"differs from colour {item['rgb'].shape[1]}x{item['rgb'].shape[0]}; "
+                       f"record depth aligned to colour (realsense-ros "
+                       f"align_depth.enable:=true)")
+    return True
+
+
+def _same(unit: _Unit) -> _Unit:
+    return unit  # the read stage: _units reads and decodes, on the reader thread
 
 
 def _remove(path: pathlib.Path) -> None:
