@@ -142,8 +142,29 @@ def test_an_error_in_any_stage_is_raised_as_it_was_and_no_thread_is_left(stage):
     assert threading.active_count() == before  # joined, not left running
     # what came before the failing item is written, as the plain loop writes it; nothing after
     assert stages.writes == [0, 1, 2]
-    assert max(stages.computes) <= (2 if stage in ("items", "read", "compute") else 3 + 2 + 1)
-    assert max(stages.reads) <= 3 + 2 + 2
+    # bounded: a failed write(3) is seen by the model at its next place (items 0..6 computed)
+    # and by the reader depth 2 ahead of what the model took
+    assert max(stages.computes) <= {"items": 2, "read": 2, "compute": 2, "write": 6}[stage]
+    assert max(stages.reads) <= {"items": 2, "read": 2, "compute": 5, "write": 8}[stage]
+
+
+def test_items_stopped_early_are_closed_on_the_reader_thread_before_the_call_ends():
+    closed = []
+
+    def items():
+        try:
+            yield from range(100)
+        finally:
+            closed.append(threading.get_ident())
+
+    def compute(k):
+        if k == 1:
+            raise Boom("model")
+        return k
+
+    with pytest.raises(Boom):
+        pipelined(items(), lambda k: k, compute, lambda r: None, depth=2)
+    assert len(closed) == 1 and closed[0] != threading.get_ident()
 
 
 def test_a_failed_write_stops_the_reader_and_the_model():

@@ -131,6 +131,11 @@ def pipelined(items: Iterable[T], read: Callable[[T], C], compute: Callable[[C],
         except BaseException as e:  # noqa: BLE001 (handed to the calling thread, in order)
             with contextlib.suppress(_Stopped):
                 ahead.put("error", e)
+        finally:  # a generator stopped early is closed here, not later by another thread
+            close = getattr(iterator, "close", None)
+            if close is not None:
+                with contextlib.suppress(Exception):
+                    close()
 
     def writer() -> None:
         try:
