@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import json
+
 import jax
 import ml_collections
 import numpy as np
 import optax
 import pytest
-from conftest import TINY_MODEL
+from conftest import TINY_MODEL, random_variables
 from flax import traverse_util
 
 from tdcnet_jax import checkpoints
@@ -186,3 +188,139 @@ def test_trainer_init_from_three_steps_and_resume_wins(tmp_path, source, capsys)
     text = capsys.readouterr().out
     assert "resumed from step 3 (init_from" in text and "tensors loaded" not in text
     assert checkpoints.resolve(workdir).name == "3"
+
+
+# ---------------------------------------------------------------- step 0 competes (selection)
+
+
+def _finetune_config(tmp_path, synthetic_tfds, lr):
+    """configs/synthetic.py:tiny on the test dataset (12 training frames, 2 of them the
+    validation slice: 2 steps per epoch), 3 epochs from a saved init_from checkpoint."""
+    from configs import synthetic
+    from tdcnet_jax.models import abstract_variables
+
+    config = synthetic.get_config("tiny")
+    config.data.data_dir = str(synthetic_tfds)
+    config.data.synthetic.num_scenes, config.data.synthetic.seed = 8, 3
+    config.num_epochs, config.optim.lr, config.optim.lr_milestones = 3, lr, ()
+    config.checkpoint_every_steps = 1000
+    config.eval_baselines, config.num_eval_pictures, config.num_worst_pictures = "", 0, 0
+    model = create_model(config.model)
+    variables = random_variables(abstract_variables(model), 0)
+    init = checkpoints.save_model(
+        tmp_path / "init", variables,
+        {"model": model_config_dict(model), "data": {"image_size": list(config.data.image_size),
+                                                     "depth_min": 0.0, "depth_max": 10.0}})
+    config.init_from = str(init)
+    return config, variables
+
+
+def _val_rmse_by_step(workdir):
+    """{step: validation RMSE} from metrics.jsonl: step 0 (init/) and every epoch."""
+    out = {}
+    for line in (workdir / "metrics.jsonl").read_text().splitlines():
+        record = json.loads(line)
+        for key in ("init/val_rmse", "epoch/val_rmse"):
+            if key in record:
+                out[record["step"]] = record[key]
+    return out
+
+
+@pytest.mark.slow
+def test_fine_tuning_that_makes_it_worse_keeps_the_init_from_weights(tmp_path, synthetic_tfds,
+                                                                     capsys):
+    from tdcnet_jax.training import trainer
+
+    # A negative learning rate: gradient ascent on the training loss, every epoch worse.
+    config, variables = _finetune_config(tmp_path, synthetic_tfds, lr=-3e-3)
+    workdir = tmp_path / "run"
+    summary = trainer.train_and_evaluate(config, workdir)
+    out = capsys.readouterr().out
+    by_step = _val_rmse_by_step(workdir)
+    assert sorted(by_step) == [0, 2, 4, 6]
+    assert all(by_step[s] > by_step[0] for s in (2, 4, 6)), by_step
+    meta = json.loads((workdir / "results.json").read_text())["meta"]
+    assert meta["step"] == 0 and summary["results"]["step"] == 0
+    assert meta["selection"] == {"step": 0, "val_rmse": pytest.approx(by_step[0]),
+                                 "init_val_rmse": pytest.approx(by_step[0]), "gain": 0.0}
+    assert "init_from weights (step 0): val rmse" in out
+    assert "selected step 0: val rmse" in out and "the init_from weights are kept" in out
+    # the kept checkpoint holds exactly the init_from weights; predict/evaluate load it
+    assert checkpoints.resolve(workdir).name == "0"
+    _, kept, _ = checkpoints.load(workdir)
+    for name in ("params", "batch_stats"):
+        got, want = _flat(kept[name]), _flat(variables[name])
+        assert got.keys() == want.keys()
+        for key in want:
+            np.testing.assert_array_equal(got[key], want[key])
+    selection = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text()
+                 .splitlines() if "selection/step" in line]
+    assert len(selection) == 1 and selection[0]["selection/step"] == 0
+
+
+@pytest.fixture(scope="module")
+def improving(tmp_path_factory, synthetic_tfds):
+    from tdcnet_jax.training import trainer
+
+    root = tmp_path_factory.mktemp("improving")
+    config, _ = _finetune_config(root, synthetic_tfds, lr=3e-3)
+    trainer.train_and_evaluate(config, root / "run")
+    return config, root / "run"
+
+
+@pytest.mark.slow
+def test_fine_tuning_that_improves_keeps_the_best_later_step(improving):
+    _, workdir = improving
+    by_step = _val_rmse_by_step(workdir)
+    best = min(by_step, key=lambda s: (by_step[s], -s))
+    assert best > 0, by_step
+    meta = json.loads((workdir / "results.json").read_text())["meta"]
+    assert meta["step"] == best and checkpoints.resolve(workdir).name == str(best)
+    selection = meta["selection"]
+    assert selection["step"] == best
+    assert selection["val_rmse"] == pytest.approx(by_step[best])
+    assert selection["init_val_rmse"] == pytest.approx(by_step[0])
+    assert selection["gain"] == pytest.approx(by_step[0] - by_step[best]) and \
+        selection["gain"] > 0
+
+
+@pytest.mark.slow
+def test_killed_after_step_0_resumes_to_the_same_run(improving, tmp_path, capsys):
+    from tdcnet_jax.training import trainer
+
+    config, reference = improving
+    workdir = tmp_path / "run"
+    trainer.train_and_evaluate(config, workdir, max_steps=0)  # stops after saving step 0
+    assert [p.name for p in (workdir / "checkpoints").iterdir() if p.name.isdigit()] == ["0"]
+    capsys.readouterr()
+    trainer.train_and_evaluate(config, workdir)
+    assert "resumed from step 0" in capsys.readouterr().out
+    assert _val_rmse_by_step(workdir) == _val_rmse_by_step(reference)
+    ours = json.loads((workdir / "results.json").read_text())["meta"]
+    theirs = json.loads((reference / "results.json").read_text())["meta"]
+    assert ours["selection"] == theirs["selection"]
+    kept = checkpoints.TrainCheckpointManager
+    with kept(reference / "checkpoints") as a, kept(workdir / "checkpoints") as b:
+        assert a.all_steps() == b.all_steps()
+        steps = a.all_steps()
+    for step in steps:  # the best and the latest ones
+        a, b = _flat(checkpoints.load(reference, step)[1]), _flat(
+            checkpoints.load(workdir, step)[1])
+        for key in a:
+            np.testing.assert_array_equal(b[key], a[key])
+
+
+def test_init_from_with_too_few_frames_stops_before_training(tmp_path, synthetic_tfds):
+    from tdcnet_jax.errors import UserError
+    from tdcnet_jax.training import trainer
+
+    config, _ = _finetune_config(tmp_path, synthetic_tfds, lr=1e-3)
+    config.data.train = "synthetic_transparent:train[:1]"
+    config.batch_size = config.eval_batch_size = 1
+    with pytest.raises(UserError) as info:
+        trainer.train_and_evaluate(config, tmp_path / "run")
+    message = str(info.value)
+    assert "\n" not in message and message.startswith("init_from: no validation examples: ")
+    assert "has 1 training frame," in message and "--config.data.val_fraction=0" in message
+    assert not (tmp_path / "run" / "checkpoints").exists() or not any(
+        (tmp_path / "run" / "checkpoints").iterdir())

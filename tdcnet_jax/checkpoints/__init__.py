@@ -19,6 +19,7 @@ from tdcnet_jax.checkpoints.integrity import (
     checkpoint_damage,
     set_aside,
     set_aside_damaged_steps,
+    step_metric,
     step_numbers,
 )
 from tdcnet_jax.checkpoints.manager import (
@@ -44,5 +45,5 @@ __all__ = [
     "REQUIRED_DATA_FIELDS", "STEP_METADATA", "TRAIN_ITEM", "TRAIN_ITEMS", "VAL_METRIC",
     "CheckpointError", "TrainCheckpointManager", "checkpoint_damage", "eval_data_config",
     "is_model_checkpoint", "load", "load_config", "quiet_abandoned_reads", "resolve",
-    "save_model", "set_aside", "set_aside_damaged_steps", "step_numbers",
+    "save_model", "set_aside", "set_aside_damaged_steps", "step_metric", "step_numbers",
 ]

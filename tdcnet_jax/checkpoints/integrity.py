@@ -20,6 +20,8 @@ import orbax.checkpoint as ocp  # noqa: F401
 
 MODEL_ITEM = "model"
 CONFIG_ITEM = "config"
+METRICS_ITEM = "metrics"  # orbax's item of the metrics a step was saved with (JSON)
+VAL_METRIC = "val_rmse"  # the validation RMSE an epoch's step is saved with (selection)
 
 DAMAGED_SUFFIX = ".damaged"
 STEP_METADATA = "_CHECKPOINT_METADATA"
@@ -30,6 +32,17 @@ def step_numbers(directory: pathlib.Path) -> list[int]:
     """The numbered step folders in ``directory``, ascending."""
     return sorted(int(p.name) for p in pathlib.Path(directory).iterdir()
                   if p.name.isdigit() and p.is_dir())
+
+
+def step_metric(directory: pathlib.Path, name: str = VAL_METRIC) -> float | None:
+    """The metric ``name`` a step folder was saved with (``<step>/metrics/metrics``), or None
+    when it has none (a mid-epoch step, a converted checkpoint) or it cannot be read."""
+    try:
+        value = json.loads((pathlib.Path(directory) / METRICS_ITEM / METRICS_ITEM).read_bytes())
+        value = float(value[name])
+    except (OSError, ValueError, TypeError, KeyError):
+        return None
+    return value if value == value and abs(value) != float("inf") else None
 
 
 def _json_damage(path: pathlib.Path, relative: str) -> str | None:

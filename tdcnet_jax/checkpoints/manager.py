@@ -7,6 +7,7 @@ optimizer state, data-iterator state, the host loop's scheduler state.
 from __future__ import annotations
 
 import json
+import logging
 import pathlib
 import weakref
 from collections.abc import Mapping
@@ -18,7 +19,9 @@ import orbax.checkpoint as ocp
 from tdcnet_jax.checkpoints.integrity import (
     CONFIG_ITEM,
     MODEL_ITEM,
+    VAL_METRIC,
     set_aside_damaged_steps,
+    step_metric,
 )
 from tdcnet_jax.checkpoints.model_files import CheckpointError, _to_jsonable
 from tdcnet_jax.runtime.abandoned_reads import quiet_abandoned_reads
@@ -27,22 +30,39 @@ TRAIN_ITEM = "train"  # optimizer state, step, rng, skipped-step counter (arrays
 DATA_ITEM = "data_iter"  # the input pipeline's iterator state (JSON)
 HOST_ITEM = "host"  # scheduler state and the host loop's epoch accumulators (JSON)
 TRAIN_ITEMS = (MODEL_ITEM, CONFIG_ITEM, TRAIN_ITEM, DATA_ITEM, HOST_ITEM)
-VAL_METRIC = "val_rmse"
+_NO_METRICS_WARNING = "Requested `tracked_metric`; did not provide metrics."
+
+
+class _NoMetricsFilter(logging.Filter):
+    """Drops orbax's warning for a save without metrics (every mid-epoch save is one)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return record.getMessage() != _NO_METRICS_WARNING
+
+
+def _quiet_no_metrics_warning() -> None:
+    logger = logging.getLogger("absl")
+    if not any(isinstance(f, _NoMetricsFilter) for f in logger.filters):
+        logger.addFilter(_NoMetricsFilter())
 
 
 class TrainCheckpointManager:
     """``<workdir>/checkpoints/<step>/``: the model-checkpoint items plus the training state.
 
     Keeps the latest ``keep`` steps and the one with the lowest ``val_rmse`` (passed as
-    ``metrics`` at the end of each epoch). Writes are atomic (orbax renames a finished temporary
-    folder), so a kill at any moment leaves the previous checkpoints intact. At start, damaged
-    newest steps are set aside (``set_aside_damaged_steps``; listed in ``set_aside``).
+    ``metrics`` at the end of each epoch, and for a fine-tuning run at step 0; a tie keeps the
+    later step). The metrics are stored with the step (``<step>/metrics/``), so the best one is
+    still known, and kept, after a restart; ``best_step`` names it. Writes are atomic (orbax
+    renames a finished temporary folder), so a kill at any moment leaves the previous
+    checkpoints intact. At start, damaged newest steps are set aside
+    (``set_aside_damaged_steps``; listed in ``set_aside``).
     """
 
     def __init__(self, directory: str | pathlib.Path, *, keep: int = 3):
         from orbax.checkpoint import checkpoint_managers as cm
 
         quiet_abandoned_reads()
+        _quiet_no_metrics_warning()
         self.directory = pathlib.Path(directory).absolute()
         self.set_aside = []  # the damaged steps found at start: [{"step", "reason", "moved_to"}]
         if jax.process_index() == 0:
@@ -57,7 +77,10 @@ class TrainCheckpointManager:
                      keep_checkpoints_without_metrics=False),
         ])
         # The temporary folder of a save cut off by a kill holds nothing usable: removed.
+        # best_fn: orbax then writes each step's metrics beside it and reads them back when
+        # it starts again (without it the best step is forgotten, and deleted, on resume).
         options = ocp.CheckpointManagerOptions(preservation_policy=policy,
+                                               best_fn=lambda m: m[VAL_METRIC], best_mode="min",
                                                enable_async_checkpointing=False, create=True,
                                                cleanup_tmp_directories=True)
         self._manager = ocp.CheckpointManager(self.directory, options=options)
@@ -69,6 +92,16 @@ class TrainCheckpointManager:
 
     def all_steps(self) -> list[int]:
         return list(self._manager.all_steps())
+
+    def metric(self, step: int) -> float | None:
+        """The validation RMSE ``step`` was saved with (None: none, e.g. a mid-epoch step)."""
+        return step_metric(self.directory / str(step))
+
+    def best_step(self) -> int | None:
+        """The kept step with the lowest validation RMSE (a tie: the later one, as the
+        preservation policy keeps); None when no kept step has one."""
+        scored = [(m, -s) for s in self.all_steps() if (m := self.metric(s)) is not None]
+        return -min(scored)[1] if scored else None
 
     def save(self, step: int, state: Any, config: Mapping[str, Any], data_state: Any,
              host_state: Mapping[str, Any], metrics: Mapping[str, float] | None = None) -> None:

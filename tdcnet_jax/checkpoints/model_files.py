@@ -8,8 +8,10 @@ A model checkpoint is an orbax composite checkpoint directory with two items:
 
 ``python -m tdcnet_jax.convert`` writes one; training writes one per step under
 ``<workdir>/checkpoints/<step>/`` and adds its own items beside these two (``manager``).
-``load`` accepts any of: a model checkpoint, a ``checkpoints/`` folder (latest step unless
-``step`` is given) or a training workdir; ``resolve`` skips damaged steps (``integrity``).
+``load`` accepts any of: a model checkpoint, a ``checkpoints/`` folder or a training workdir:
+there, ``step`` if given, else the run's selected step (the one with the lowest validation RMSE,
+step 0 of a fine-tuning run included), else (no step has one) the latest; ``resolve`` skips
+damaged steps (``integrity``).
 """
 
 from __future__ import annotations
@@ -23,7 +25,13 @@ from typing import Any
 import jax
 import orbax.checkpoint as ocp
 
-from tdcnet_jax.checkpoints.integrity import CONFIG_ITEM, MODEL_ITEM, _cached_damage, step_numbers
+from tdcnet_jax.checkpoints.integrity import (
+    CONFIG_ITEM,
+    MODEL_ITEM,
+    _cached_damage,
+    step_metric,
+    step_numbers,
+)
 from tdcnet_jax.errors import UserError
 from tdcnet_jax.models import TDCNet, abstract_variables, create_model
 from tdcnet_jax.runtime.abandoned_reads import quiet_abandoned_reads
@@ -57,8 +65,10 @@ def is_model_checkpoint(path: pathlib.Path) -> bool:
 def resolve(path: str | pathlib.Path, step: int | None = None) -> pathlib.Path:
     """The model-checkpoint directory that ``path`` designates (see the module docstring).
 
-    Without ``step``, the newest step whose model is intact (a damaged newer one is skipped with
-    one line on stderr); a damaged single checkpoint or a damaged ``step`` is refused.
+    Without ``step``, in a run's step folders: the intact step with the lowest validation RMSE
+    (``integrity.step_metric``; a tie: the later step, the one training keeps), else the newest
+    intact step (a damaged one is skipped with one line on stderr); a damaged single checkpoint
+    or a damaged ``step`` is refused.
     """
     path = pathlib.Path(path).expanduser().absolute()
     if not path.exists():
@@ -87,13 +97,19 @@ def resolve(path: str | pathlib.Path, step: int | None = None) -> pathlib.Path:
             raise CheckpointError(f"checkpoint step folder {path / str(step)} is damaged: "
                                   f"{damage}")
         return path / str(step)
+    scored = {s: m for s in steps if (m := step_metric(path / str(s))) is not None}
+    # the best by validation first (lowest RMSE, later step on a tie), then newest first
+    order = sorted(scored, key=lambda s: (scored[s], -s)) + [
+        s for s in reversed(steps) if s not in scored]
     skipped = []
-    for s in reversed(steps):
+    for s in order:
         damage = _cached_damage(path / str(s))
         if damage is None:
+            which = ("the best good one by validation RMSE" if s in scored
+                     else "the newest good one")
             for bad, why in skipped:
                 print(f"warning: checkpoint step folder {path / str(bad)} is damaged ({why}); "
-                      f"using step {s}, the newest good one", file=sys.stderr, flush=True)
+                      f"using step {s}, {which}", file=sys.stderr, flush=True)
             return path / str(s)
         skipped.append((s, damage))
     if skipped:

@@ -1,13 +1,14 @@
 """Evaluate a checkpoint on test sets: the paper's table, results.json, report.html, per-image
 metrics and error-map pictures.
 
-    python evaluate.py --ckpt runs/transcg                       # a training workdir (latest)
+    python evaluate.py --ckpt runs/transcg                       # a training workdir (best)
     python evaluate.py --ckpt checkpoints/transcg_official --split transcg:test
     python evaluate.py --ckpt runs/cgood --config configs/cleargrasp_ood.py \\
         --config.data.data_dir=/data/tfds --protocol full --out runs/cgood/eval_full
 
 --ckpt: a model checkpoint (``python -m tdcnet_jax.convert`` output), a ``checkpoints/`` folder
-or a training workdir (``--step`` picks a step, default the latest). Test sets: --split, else
+or a training workdir (``--step`` picks a step, default the run's best by validation RMSE,
+else the latest). Test sets: --split, else
 the --config's ``data.eval``, else the checkpoint config's ``data.eval`` (a converted official
 checkpoint has none: give --split or --config). --protocol, --num_pictures, --num_worst and
 --batch_size default to the --config's eval_protocol, num_eval_pictures, num_worst_pictures and
@@ -50,7 +51,8 @@ def define_flags() -> None:
     if "ckpt" in FLAGS:
         return
     flags.DEFINE_string("ckpt", None, "model checkpoint, checkpoints/ folder or workdir")
-    flags.DEFINE_integer("step", None, "training step to evaluate (default: the latest)")
+    flags.DEFINE_integer("step", None, "training step to evaluate (default: the best by "
+                         "validation RMSE, else the latest)")
     config_flags.DEFINE_config_file(
         "config", None, "experiment config (a name such as transcg, or a file) for data "
         "locations and test sets",

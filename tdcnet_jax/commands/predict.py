@@ -156,7 +156,8 @@ def parse_options(argv: Sequence[str] | None) -> PredictOptions:
                              "--backend openvino the exported model (.onnx file or a folder "
                              "holding model.onnx)")
     parser.add_argument("--step", type=int, default=None,
-                        help="training step (default latest; --backend jax)")
+                        help="training step (default: the run's best by validation RMSE, else the "
+                             "latest; --backend jax)")
     parser.add_argument("--backend", default="jax", choices=BACKENDS,
                         help="jax (default): the checkpoint run by JAX; openvino: a model "
                              "exported by python -m tdcnet_jax.export, run by OpenVINO on the "

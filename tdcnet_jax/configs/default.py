@@ -19,9 +19,11 @@ def get_config() -> ml_collections.ConfigDict:
     config = ml_collections.ConfigDict()
     config.seed = 0
     # Fine-tuning: start at step 0 from these weights (a converted checkpoint, a training step
-    # or a workdir: its latest step) with a fresh optimizer; "" = fresh weights. A workdir that
-    # has checkpoints resumes instead. init_from_strict=False takes only the tensors whose path
-    # and shape match (a variant model) and lists the newly initialised ones.
+    # or a workdir: its best step by validation, else its latest) with a fresh optimizer; "" =
+    # fresh weights. Those weights are validated and saved as step 0, which competes with the
+    # fine-tuned epochs for the kept checkpoint. A workdir that has checkpoints resumes instead.
+    # init_from_strict=False takes only the tensors whose path and shape match (a variant model)
+    # and lists the newly initialised ones.
     config.init_from = ""
     config.init_from_strict = True
 

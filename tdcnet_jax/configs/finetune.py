@@ -10,8 +10,11 @@ scenes (or ``split.json``'s test scenes) are held out and evaluated at the end, 
 depth and inpainting baselines. Training starts at step 0 from ``init_from`` (the official
 architecture: the model fields stay those of configs/default.py) with a fresh optimizer, a
 learning rate ten times below the paper's and a few epochs, as a small set of one's own domain
-wants. Another starting point: ``--config.init_from=runs/transcg`` (a workdir, latest step) or
-``runs/transcg/checkpoints/4000``; a variant model: ``--config.init_from_strict=False``.
+wants. The init_from weights are validated and saved as step 0: the kept checkpoint is the best
+on the validation slice, step 0 included (results.json's ``meta.selection`` says which step won
+and the gain over step 0). Another starting point: ``--config.init_from=runs/transcg`` (a
+workdir: its best step) or ``runs/transcg/checkpoints/4000``; a variant model:
+``--config.init_from_strict=False``.
 """
 
 from tdcnet_jax.configs import default

@@ -317,6 +317,21 @@ def make_eval_loader(data_config: Any, spec: str, batch_size: int, *,
                         batch_size, process_index, process_count, mesh, with_ids)
 
 
+def no_validation_message(train: str, sizes: Sequence[int], val_fraction: float) -> str:
+    """One line: why ``train`` gives no validation slice, and what to set."""
+    total = int(sum(sizes))
+    per = "" if len(sizes) < 2 else f" ({' + '.join(str(int(n)) for n in sizes)})"
+    if val_fraction <= 0:
+        why = f"data.val_fraction={val_fraction} holds none out"
+        fix = "set --config.data.val_fraction (e.g. 0.1)"
+    else:
+        why = (f"too few for a validation slice of data.val_fraction={val_fraction} (a "
+               f"dataset needs 2 frames or more: one is kept for training)")
+        fix = "add frames to data.train, or set --config.data.val_fraction=0 to train without one"
+    return (f"no validation examples: data.train {train} has {total} training "
+            f"frame{'' if total == 1 else 's'}{per}, {why}; {fix}")
+
+
 def make_val_loader(data_config: Any, batch_size: int, *, process_index: int | None = None,
                     process_count: int | None = None, mesh=None,
                     with_ids: bool = False) -> EvalLoader:
@@ -328,8 +343,7 @@ def make_val_loader(data_config: Any, batch_size: int, *, process_index: int | N
         out = [sources.Segment(d, n - val_count(n, val_fraction), val_count(n, val_fraction))
                for d, n in enumerate(sizes)]
         if not any(s.length for s in out):
-            raise UserError(f"no validation examples: val_fraction={val_fraction} of "
-                             f"{data_config.train} with sizes {list(sizes)}")
+            raise UserError(no_validation_message(data_config.train, sizes, val_fraction))
         return out
 
     return _eval_loader(data_config, specs, segments, batch_size, process_index, process_count,

@@ -14,6 +14,13 @@ Fine-tuning: ``config.init_from`` (a converted checkpoint, a training step or a 
 the run at step 0 with those params and batch_stats and a fresh optimizer
 (``tdcnet_jax.training.warm_start``; ``config.init_from_strict=False`` takes only the tensors
 whose path and shape match). A workdir that already has checkpoints resumes instead, and says so.
+Before the first step, the init_from weights are evaluated on the validation slice and saved as
+step 0 with that RMSE, so that step 0 competes with the fine-tuned epochs: the kept and finally
+evaluated checkpoint (and what ``predict`` or ``evaluate.py`` load from the workdir) is the best
+on validation, step 0 included; a fine-tuning run never ends worse on validation than it started.
+The final line, metrics.jsonl (``selection/*``) and results.json (``meta.selection``) say which
+step won, its validation RMSE, step 0's and the gain. A training split too small for a
+validation slice stops the run before training, in one line saying what to set.
 
 Outputs in ``workdir``: ``checkpoints/<step>/``, ``metrics.jsonl`` (one JSON object per log
 line), TensorBoard event files (``tensorboard/``: the scalars, and every epoch the preview of
@@ -40,6 +47,7 @@ import numpy as np
 
 from tdcnet_jax import checkpoints, evaluation
 from tdcnet_jax.data import pipeline, prepare, sources
+from tdcnet_jax.errors import UserError
 from tdcnet_jax.models import create_model
 from tdcnet_jax.runtime import progress, sharding
 from tdcnet_jax.training import schedules, steps, warm_start
@@ -147,10 +155,17 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     steps_per_epoch = train_loader.steps_per_epoch
     total_steps = steps_per_epoch * config.num_epochs
     model = create_model(config.model)
+    init_from = str(config.get("init_from", "") or "")
     validation = None
     if config.data.val_fraction > 0:
-        validation = evaluation.Evaluator.for_validation(
-            model, config.data, config.eval_batch_size, mesh=mesh, protocol=config.eval_protocol)
+        try:
+            validation = evaluation.Evaluator.for_validation(
+                model, config.data, config.eval_batch_size, mesh=mesh,
+                protocol=config.eval_protocol)
+        except UserError as e:
+            if init_from:  # the step-0 comparison needs validation frames
+                raise UserError(f"init_from: {e}") from None
+            raise
     tx, lr_fn = schedules.create_optimizer(config.optim, steps_per_epoch)
     scheduler = schedules.LossRatioScheduler.from_config(config.loss)
     host = _initial_host_state()
@@ -159,7 +174,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     config_dict = config_to_dict(config)
 
     latest = ckpt.latest_step()
-    init_from = str(config.get("init_from", "") or "")
     rng, image_size = jax.random.PRNGKey(config.seed), tuple(config.data.image_size)
     if init_from and latest is None:  # fine-tuning: step 0 on those weights, fresh optimizer
         state, report = warm_start.warm_start_state(
@@ -167,6 +181,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
             strict=bool(config.get("init_from_strict", True)), lr_fn=lr_fn, mesh=mesh)
         for line in report.lines():
             print(line, flush=True)
+        if validation is None and not config.select_on_test:
+            print("init_from without a validation slice (data.val_fraction=0): the fine-tuned "
+                  "steps are not compared with the init_from weights and the latest step is "
+                  "kept; set --config.data.val_fraction (e.g. 0.1) to compare", flush=True)
     else:
         state = steps.create_train_state(model, tx, rng, image_size, lr_fn=lr_fn, mesh=mesh)
     if latest is not None:
@@ -194,6 +212,19 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
         host_now = dict(host, smooth_sum=float(jax.device_get(smooth_sum)),
                         smooth_batches=smooth_batches, scheduler=scheduler.state_dict())
         ckpt.save(step, state, config_dict, train_loader.get_state(), host_now, metrics_)
+
+    if init_from and latest is None and validation is not None:
+        # Step 0: the init_from weights on the validation slice, saved with their RMSE, so
+        # that the best checkpoint by validation can be them.
+        val, score = _validate(validation, state)
+        writer.write(0, val, prefix="init/")
+        writer.write_image(0, PREVIEW_TAG, validation.preview(
+            variables_of(state), int(config.get("num_preview_frames", 4))))
+        if score is not None and math.isfinite(score):
+            host["best_step"], host["best_val_rmse"], host["init_val_rmse"] = 0, score, score
+            save({checkpoints.VAL_METRIC: score})
+        print(f"init_from weights (step 0): val {evaluation.SELECTION_METRIC} {score:.4f}",
+              flush=True)
 
     bar = progress.bar(total=total_steps, initial=step, desc="train", unit="step",
                        quiet=None if jax.process_index() == 0 else True)
@@ -234,7 +265,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
                 ckpt_metrics = None
                 if score is not None and math.isfinite(score):
                     ckpt_metrics = {checkpoints.VAL_METRIC: score}
-                    if host["best_val_rmse"] is None or score < host["best_val_rmse"]:
+                    # a tie: the later step, the one the manager keeps (BestN)
+                    if host["best_val_rmse"] is None or score <= host["best_val_rmse"]:
                         host["best_val_rmse"], host["best_step"] = score, step
                 shown = "" if score is None else f", val {evaluation.SELECTION_METRIC} {score:.4f}"
                 bar.write(f"epoch {epoch}: mean smooth loss {mean_smooth:.4f}, "
@@ -264,6 +296,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     results = final_evaluation(config, workdir, ckpt, state, host, mesh)
     writer.write(step, {f"test/{split}/{k}": v for split, r in results["splits"].items()
                         for k, v in r["model"].items()})
+    selection = results.get("selection")
+    if selection is not None:
+        writer.write(step, {k: v for k, v in selection.items() if v is not None},
+                     prefix="selection/")
+        if jax.process_index() == 0:
+            print(selection_line(selection), flush=True)
     print(f"results: {workdir / 'results.json'} (checkpoint {results['checkpoint']}, selected "
           f"by the {results['selected_by']})", flush=True)
     writer.close()
@@ -293,6 +331,32 @@ def _validate(validation: evaluation.Evaluator | None,
     return evaluation.scalars(results, prefix="val_"), validation.score(results)
 
 
+def selection_line(selection: Mapping[str, Any]) -> str:
+    """One line: the step kept, its validation RMSE and (fine-tuning) step 0's and the gain."""
+    line = f"selected step {selection['step']}"
+    if selection.get("val_rmse") is not None:
+        line += f": val {evaluation.SELECTION_METRIC} {selection['val_rmse']:.4f}"
+    if selection.get("init_val_rmse") is not None:
+        line += f"; init_from weights (step 0) {selection['init_val_rmse']:.4f}"
+        if selection.get("gain") is not None:
+            line += f", gain {selection['gain']:.4f}"
+            if selection["step"] == 0:
+                line += " (no fine-tuned step did better: the init_from weights are kept)"
+    return line
+
+
+def selection_of(ckpt: checkpoints.TrainCheckpointManager, step: int,
+                 host: Mapping[str, Any]) -> dict:
+    """results.json's ``meta.selection``: step, val_rmse (None: not validated), init_val_rmse
+    (step 0 of a fine-tuning run; None otherwise) and gain (init_val_rmse - val_rmse)."""
+    val = host.get("best_val_rmse") if step == host.get("best_step") else None
+    if val is None:
+        val = ckpt.metric(step)
+    init = host.get("init_val_rmse")
+    return {"step": int(step), "val_rmse": val, "init_val_rmse": init,
+            "gain": None if val is None or init is None else init - val}
+
+
 def variables_of(state: steps.TrainState) -> dict:
     return {"params": state.params, "batch_stats": state.batch_stats}
 
@@ -307,6 +371,8 @@ def final_evaluation(config, workdir: pathlib.Path, ckpt: checkpoints.TrainCheck
     selected_by = (f"validation slice of {config.data.train} "
                    f"(val_fraction {config.data.val_fraction})")
     best_step = host.get("best_step")
+    if best_step is not None and best_step not in ckpt.all_steps():
+        best_step = ckpt.best_step()  # the kept best, should the host's record be gone
     if config.select_on_test and specs:
         # The official code's practice: select on the (first) test set, among the saved steps.
         first = evaluation.Evaluator.for_test_sets(
@@ -321,12 +387,13 @@ def final_evaluation(config, workdir: pathlib.Path, ckpt: checkpoints.TrainCheck
         selected_by = "latest checkpoint (no validation metrics)"
     state, _, _ = ckpt.restore(best_step, state)
     checkpoint = ckpt.directory / str(best_step)
+    selection = selection_of(ckpt, best_step, host)
     metadata = {"checkpoint": checkpoint, "step": best_step, "selected_by": selected_by,
-                "image_size": list(config.data.image_size)}
+                "image_size": list(config.data.image_size), "selection": selection}
     done = evaluation.run_and_write(model, variables_of(state), config.data, settings, workdir,
                                     mesh=mesh, metadata=metadata,
                                     progress=jax.process_index() == 0)
     if jax.process_index() == 0:
         print(evaluation.format_table(done.results), flush=True)
     return {"splits": done.results, "checkpoint": str(checkpoint), "step": best_step,
-            "selected_by": selected_by}
+            "selected_by": selected_by, "selection": selection}

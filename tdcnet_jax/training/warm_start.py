@@ -2,7 +2,8 @@
 
 ``init_from`` is anything ``checkpoints.load`` reads: a converted checkpoint directory
 (``python -m tdcnet_jax.convert``), one step of a training run (``<workdir>/checkpoints/<N>``),
-a ``checkpoints/`` folder or a training workdir (its latest step). Its ``params`` and
+a ``checkpoints/`` folder or a training workdir (its best step by validation RMSE, else its
+latest). Its ``params`` and
 ``batch_stats`` replace the fresh ones; the optimizer state, the step and the rng are fresh.
 
 strict (default): the two variable trees must have the same paths and shapes; otherwise
