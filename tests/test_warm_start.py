@@ -294,7 +294,7 @@ def test_killed_after_step_0_resumes_to_the_same_run(improving, tmp_path, capsys
     assert [p.name for p in (workdir / "checkpoints").iterdir() if p.name.isdigit()] == ["0"]
     capsys.readouterr()
     trainer.train_and_evaluate(config, workdir)
-    assert "resumed from step 0" in capsys.readouterr().out
+    assert "resumed from step 0 (the init_from weights" in capsys.readouterr().out
     assert _val_rmse_by_step(workdir) == _val_rmse_by_step(reference)
     ours = json.loads((workdir / "results.json").read_text())["meta"]
     theirs = json.loads((reference / "results.json").read_text())["meta"]

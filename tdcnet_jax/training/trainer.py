@@ -192,9 +192,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
         train_loader.set_state(data_state)
         if host.get("scheduler") is not None:
             scheduler.load_state_dict(host["scheduler"])
-        print(f"resumed from step {latest}" + (
-            f" (init_from {init_from} is not used: resuming the run in {workdir} wins)"
-            if init_from else ""), flush=True)
+        if init_from and latest == 0:
+            why = " (the init_from weights, validated and saved before the first step)"
+        elif init_from:
+            why = f" (init_from {init_from} is not used: resuming the run in {workdir} wins)"
+        else:
+            why = ""
+        print(f"resumed from step {latest}{why}", flush=True)
 
     train_step = steps.make_train_step(
         config.loss, mesh=mesh,
