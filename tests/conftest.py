@@ -1,4 +1,4 @@
-"""Shared test fixtures.
+"""Shared test fixtures (the plain helpers that several files share are in helpers.py).
 
 Parity fixtures live outside the repo (``$TDCNET_REF_CASES``, set by ``.ci/run``). Outside CI a
 missing fixture or optional package skips the test; under ``CI=true`` it fails instead.
@@ -36,13 +36,10 @@ def xla_flags(devices: int = 1) -> str:
 
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + XLA_TEST_FLAGS).strip()
 
-import cv2  # noqa: E402
 import filelock  # noqa: E402
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
 import pytest  # noqa: E402
-from flax import traverse_util  # noqa: E402
+from helpers import REPO_ROOT, SYNTHETIC_SCENES, SYNTHETIC_SEED, save_tiny_checkpoint  # noqa: E402
 
 jax.config.update("jax_default_prng_impl", os.environ["JAX_DEFAULT_PRNG_IMPL"])
 
@@ -53,12 +50,7 @@ JAX_CACHE_DIR = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
 jax.config.update("jax_compilation_cache_dir", JAX_CACHE_DIR)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
-# The tests' tiny model (create_model keywords): one window of 4x4, one block per stage, 16
-# decoder features. Files add only what they change.
-TINY_MODEL = dict(embed_dim=8, depths=(1, 1, 1, 1), num_heads=(1, 1, 1, 1), window_size=4,
-                  decoder_features=16)
 IN_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
-REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def pytest_configure(config):
@@ -120,9 +112,9 @@ def torch_module():
 
 @pytest.fixture(scope="session")
 def synthetic_tfds(tmp_path_factory) -> pathlib.Path:
-    """A TFDS folder holding a small built-in synthetic dataset (8 scenes, seed 3: 12 train and
-    4 test examples), prepared once per test run by the prepare CLI (pytest-xdist workers share
-    it: the first one to get the lock prepares it)."""
+    """A TFDS folder holding a small built-in synthetic dataset (helpers.SYNTHETIC_SCENES = 8
+    scenes, seed 3: 12 train and 4 test examples), prepared once per test run by the prepare CLI
+    (pytest-xdist workers share it: the first one to get the lock prepares it)."""
     shared = tmp_path_factory.getbasetemp()
     if os.environ.get("PYTEST_XDIST_WORKER"):
         shared = shared.parent  # the run's folder, above the per-worker ones
@@ -130,11 +122,19 @@ def synthetic_tfds(tmp_path_factory) -> pathlib.Path:
     with filelock.FileLock(str(data_dir) + ".lock"):
         if not (data_dir / "prepared").is_file():
             subprocess.run([sys.executable, "-m", "tdcnet_jax.data.prepare", "--dataset",
-                            "synthetic", "--data_dir", str(data_dir), "--num_scenes", "8",
-                            "--seed", "3"], check=True, capture_output=True, timeout=900,
-                           cwd=REPO_ROOT)
+                            "synthetic", "--data_dir", str(data_dir), "--num_scenes",
+                            str(SYNTHETIC_SCENES), "--seed", str(SYNTHETIC_SEED)], check=True,
+                           capture_output=True, timeout=900, cwd=REPO_ROOT)
             (data_dir / "prepared").touch()
     return data_dir
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory) -> pathlib.Path:
+    """A tiny random-weight TDCNet checkpoint (``helpers.save_tiny_checkpoint``'s defaults: input
+    TINY_CKPT_HW, depth range [0, TINY_CKPT_DEPTH_MAX]), made once per session (per
+    pytest-xdist worker: each writes its own, in its own temporary folder). Read-only."""
+    return save_tiny_checkpoint(tmp_path_factory.mktemp("tiny_checkpoint") / "ckpt")
 
 
 def run_python(code: str, *, devices: int = 1, env: dict | None = None, timeout: int = 600,
@@ -155,38 +155,6 @@ def run_python(code: str, *, devices: int = 1, env: dict | None = None, timeout:
         raise AssertionError(
             f"subprocess failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
     return proc
-
-
-def random_variables(abstract, seed: int) -> dict:
-    """Values of flax's kind for each leaf of ``jax.eval_shape(model.init, ...)``: kernels
-    N(0, 1/fan_in), relative-position tables N(0, 0.02^2), norm scales 1, biases 0, running
-    mean 0 and variance 1. (No compiled init: its random-number code is slow to compile.)"""
-    rng = np.random.default_rng(seed)
-    out = {}
-    for path, leaf in traverse_util.flatten_dict(abstract).items():
-        name, shape = path[-1], leaf.shape
-        if name == "kernel":
-            value = rng.normal(size=shape) / np.sqrt(np.prod(shape[:-1]))
-        elif name == "relative_position_bias_table":
-            value = 0.02 * rng.normal(size=shape)
-        elif name in ("scale", "var"):
-            value = np.ones(shape)
-        else:
-            value = np.zeros(shape)
-        out[path] = jnp.asarray(value, leaf.dtype)
-    return traverse_util.unflatten_dict(out)
-
-
-def cv2_inpainted(depth, mask):
-    """The inpainting baseline written directly with OpenCV (the tests' reference for
-    ``evaluation.inpaint_batch``): (B, H, W) metres, holes = no depth or transparent mask."""
-    out = []
-    for d, m in zip(depth, mask):
-        hole = (d <= 0) | m
-        filled = cv2.inpaint(np.where(hole, 0, d).astype(np.float32), hole.astype(np.uint8), 5,
-                             cv2.INPAINT_NS)
-        out.append(np.where(hole, filled, d))
-    return np.stack(out)
 
 
 # The slowest files first: pytest-xdist's loadfile scheduling hands files out in collection

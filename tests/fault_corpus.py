@@ -79,8 +79,10 @@ def _snapshot(path: pathlib.Path):
 
 def build_fixtures(root: pathlib.Path) -> dict:
     """Everything the cases read; returns named paths. Reuses what a --keep folder holds."""
-    import test_train
-    from test_faults import damage
+    # conftest sets the test suite's JAX settings in os.environ (rbg keys, XLA at -O0, one
+    # persistent compilation cache), which _env() hands to the commands run here.
+    import conftest  # noqa: F401
+    from helpers import damage, tiny_train_args, write_bad_downloads
 
     from tdcnet_jax.data import layouts
 
@@ -91,8 +93,7 @@ def build_fixtures(root: pathlib.Path) -> dict:
                                "--num_scenes", "8", "--seed", "3"], env=env)
         assert proc.returncode == 0, proc.stderr[-2000:]
         (fx["tfds"] / "prepared").touch()
-    tiny = [*test_train.TINY, f"--config.data.data_dir={fx['tfds']}",
-            "--config.data.synthetic.num_scenes=8", "--config.data.synthetic.seed=3"]
+    tiny = tiny_train_args(fx["tfds"])
     fx["tiny"] = tiny
     if not (fx["run"] / "checkpoints" / "4").is_dir():
         proc = _run(TRAIN + tiny + ["--workdir", str(fx["run"]), "--max_steps=4"], env=env)
@@ -125,9 +126,8 @@ def build_fixtures(root: pathlib.Path) -> dict:
     bad = root / "downloads"
     bad.mkdir(exist_ok=True)
     import torch
-    from test_faults import _bad_files
 
-    _bad_files(bad, torch)
+    write_bad_downloads(bad, torch)
     fx["downloads"] = bad
     (bad / "not_a_checkpoint.tar").write_bytes(b"not a checkpoint")
 
@@ -155,11 +155,11 @@ def build_fixtures(root: pathlib.Path) -> dict:
 
     transcg = root / "transcg_mismatch"
     if not transcg.is_dir():
-        from test_data_builders import H, W, write_transcg
+        from helpers import LAYOUT_H, LAYOUT_W, write_transcg
 
         write_transcg(transcg)
         layouts._png(transcg / "scene1" / "3" / "depth1.png",
-                     np.full((H // 2, W // 2), 800, np.uint16))
+                     np.full((LAYOUT_H // 2, LAYOUT_W // 2), 800, np.uint16))
     fx["transcg_mismatch"] = transcg
     return fx
 

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import TINY_MODEL, random_variables
+from helpers import TINY_MODEL, initial_variables
 
 from configs import ablation
 from tdcnet_jax import checkpoints
@@ -48,7 +48,6 @@ ROWS = {
 SCOPES = {("cnn", "swin"): ("resnet", "swin"), ("swin", "cnn"): ("swin", "resnet"),
           ("cnn", "cnn"): ("resnet_a", "resnet_b"), ("swin", "swin"): ("swin_a", "swin_b")}
 IN_CHANNELS = {"depth": 1, "rgb": 3, "rgbd": 4}
-TINY = dict(TINY_MODEL, stem_features=8, resnet_blocks=(1, 1, 1, 1))
 H = W = 32
 
 
@@ -76,7 +75,7 @@ def _leaf(tree, path):
 
 def _tiny(config, data_dir):
     """The config at tiny widths on the built-in synthetic data (32 x 32, batch 2)."""
-    config.model.update(TINY)
+    config.model.update(dict(TINY_MODEL, stem_features=8, resnet_blocks=(1, 1, 1, 1)))
     config.data.update(train="synthetic_transparent:train", eval="synthetic_transparent:test",
                        data_dir=str(data_dir), image_size=(H, W), num_workers=0,
                        val_fraction=0.0)
@@ -109,7 +108,7 @@ def test_each_config_trains_a_few_steps_with_its_variant(name, batches, syntheti
     # trainer run below): XLA:CPU takes ~10 s per variant to compile the init's random numbers.
     abstract = jax.eval_shape(model.init, jax.random.PRNGKey(0), jnp.zeros((1, H, W, 3)),
                               jnp.zeros((1, H, W)))
-    state = steps.train_state_from_variables(model, tx, random_variables(abstract, seed=0),
+    state = steps.train_state_from_variables(model, tx, initial_variables(abstract, seed=0),
                                                  jax.random.PRNGKey(1), lr_fn=lr_fn)
     params = state.params
     pair = (config.model.backbone_a, config.model.backbone_b)

@@ -1,89 +1,16 @@
-"""ROS 1 and ROS 2 bags written here with rosbags: completed depth round-trips, topics, pairing."""
+"""ROS 1 and ROS 2 bags written with rosbags (helpers.write_bag): completed depth round-trips,
+topics, pairing."""
 
 from __future__ import annotations
 
-import pathlib
-
 import numpy as np
 import pytest
+from helpers import BAG_K as K
+from helpers import bag_frames, read_topic, ros_header, ros_image, write_bag
 from rosbags.highlevel import AnyReader  # the test extra installs rosbags
-from rosbags.rosbag1 import Writer as Writer1
-from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_typestore
 
 from tdcnet_jax.predict import ros_bags
-
-H, W = 12, 16
-K = np.array([[20.0, 0, 7.5], [0, 21.0, 5.5], [0, 0, 1]])
-
-
-def frames(n=3):
-    out = []
-    for i in range(n):
-        rng = np.random.default_rng(i)
-        depth_mm = np.full((H, W), 600 + 50 * i, np.uint16)
-        depth_mm[3:7, 4:9] = 0
-        out.append((rng.integers(0, 256, (H, W, 3)).astype(np.uint8), depth_mm))
-    return out
-
-
-def _image(ts, header, array, encoding):
-    flat = np.ascontiguousarray(array)
-    row = flat.shape[1] * (flat.shape[2] if flat.ndim == 3 else 1) * flat.dtype.itemsize
-    return ts.types[ros_bags.IMAGE](header=header, height=flat.shape[0], width=flat.shape[1],
-                                encoding=encoding, is_bigendian=0, step=row,
-                                data=flat.view(np.uint8).reshape(-1))
-
-
-def _header(ts, ros1, stamp_ns, frame="camera_color_optical_frame"):
-    t = ts.types["builtin_interfaces/msg/Time"](sec=stamp_ns // 10**9,
-                                                 nanosec=stamp_ns % 10**9)
-    cls = ts.types["std_msgs/msg/Header"]
-    return cls(seq=0, stamp=t, frame_id=frame) if ros1 else cls(stamp=t, frame_id=frame)
-
-
-def _info(ts, ros1, header):
-    cls = ts.types[ros_bags.CAMERA_INFO]
-    roi = ts.types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0,
-                                                        width=0, do_rectify=False)
-    fields = dict(header=header, height=H, width=W, distortion_model="plumb_bob",
-                  binning_x=0, binning_y=0, roi=roi)
-    mats = {"D": np.zeros(5), "K": K.ravel(), "R": np.eye(3).ravel(),
-            "P": np.concatenate([K, np.zeros((3, 1))], 1).ravel()}
-    fields.update({(k if ros1 else k.lower()): v for k, v in mats.items()})
-    return cls(**fields)
-
-
-def write_bag(path, ros1, *, color_topic="/camera/color/image_raw",
-              depth_topic="/camera/aligned_depth_to_color/image_raw",
-              info_topic="/camera/color/camera_info", color_enc="rgb8", depth_enc="16UC1",
-              extra_depth_topic=None, n=3):
-    """n frames 100 ms apart; depth stamped 3 ms after its colour frame; camera info."""
-    ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
-    writer = Writer1(path) if ros1 else Writer2(path, version=8)
-    ser = ts.serialize_ros1 if ros1 else ts.serialize_cdr
-    with writer:
-        c = writer.add_connection(color_topic, ros_bags.IMAGE, typestore=ts)
-        d = writer.add_connection(depth_topic, ros_bags.IMAGE, typestore=ts)
-        e = (writer.add_connection(extra_depth_topic, ros_bags.IMAGE, typestore=ts)
-             if extra_depth_topic else None)
-        i = writer.add_connection(info_topic, ros_bags.CAMERA_INFO, typestore=ts)
-        for k, (rgb, depth_mm) in enumerate(frames(n)):
-            t = 10**9 + k * 10**8
-            color = rgb[..., ::-1] if color_enc == "bgr8" else rgb
-            writer.write(c, t, ser(_image(ts, _header(ts, ros1, t), color, color_enc),
-                                   ros_bags.IMAGE))
-            writer.write(i, t, ser(_info(ts, ros1, _header(ts, ros1, t)), ros_bags.CAMERA_INFO))
-            if depth_enc == "32FC1":
-                depth = np.where(depth_mm > 0, depth_mm / 1000.0, np.nan).astype(np.float32)
-            else:
-                depth = depth_mm
-            td = t + 3 * 10**6
-            msg = ser(_image(ts, _header(ts, ros1, td), depth, depth_enc), ros_bags.IMAGE)
-            writer.write(d, td, msg)
-            if e is not None:
-                writer.write(e, td, msg)
-    return path
 
 
 class Completer:
@@ -94,14 +21,6 @@ class Completer:
     def __call__(self, rgbs, depths):
         Completer.calls += 1
         return [np.where(d > 0, d + 0.01, 1.0).astype(np.float32) for d in depths]
-
-
-def read_topic(path, topic):
-    with AnyReader([pathlib.Path(path)],
-                   default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
-        conns = [c for c in reader.connections if c.topic == topic]
-        return [(t, reader.deserialize(raw, c.msgtype))
-                for c, t, raw in reader.messages(connections=conns)]
 
 
 @pytest.mark.parametrize("ros1", [False, True], ids=["ros2", "ros1"])
@@ -125,7 +44,7 @@ def test_roundtrip_one_completed_message_per_pair(tmp_path, ros1, encoding):
     assert [ros_bags.stamp_ns(m.header) for _, m in out] == [ros_bags.stamp_ns(m.header)
                                                          for _, m in inputs]
     assert all(m.header.frame_id == "camera_color_optical_frame" for _, m in out)
-    for (_, msg), (_, depth_mm) in zip(out, frames()):
+    for (_, msg), (_, depth_mm) in zip(out, bag_frames()):
         assert msg.encoding == encoding
         got, _ = ros_bags.decode_depth(msg, "out")
         want = np.where(depth_mm > 0, depth_mm / 1000.0 + 0.01, 1.0)
@@ -189,7 +108,7 @@ def test_pairing_tolerance_and_bad_outputs(tmp_path):
 
 def test_decoding_honours_step_and_endianness():
     ts = get_typestore(Stores.ROS2_HUMBLE)
-    header = _header(ts, False, 0)
+    header = ros_header(ts, False, 0)
     depth = np.arange(6, dtype=">u2").reshape(2, 3)
     padded = np.zeros((2, 8), np.uint8)  # step 8 > 3 * 2 bytes
     padded[:, :6] = depth.view(np.uint8).reshape(2, 6)
@@ -199,7 +118,7 @@ def test_decoding_honours_step_and_endianness():
     # units / 1000 in float32, bit for bit as the datasets and DepthCompleter convert
     np.testing.assert_array_equal(metres, np.arange(6, dtype=np.float32).reshape(2, 3) / 1000)
     bgra = np.arange(2 * 3 * 4, dtype=np.uint8).reshape(2, 3, 4)
-    msg = _image(ts, header, bgra, "bgra8")
+    msg = ros_image(ts, header, bgra, "bgra8")
     np.testing.assert_array_equal(ros_bags.decode_color(msg, "c"), bgra[..., [2, 1, 0]])
     with pytest.raises(ros_bags.BagError, match="colour encoding 'yuv422'"):
-        ros_bags.decode_color(_image(ts, header, bgra, "yuv422"), "c")
+        ros_bags.decode_color(ros_image(ts, header, bgra, "yuv422"), "c")

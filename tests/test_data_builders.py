@@ -1,4 +1,5 @@
-"""TFDS builders over tiny trees in each official layout, with hand-chosen values."""
+"""TFDS builders over tiny trees in each official layout (the TransCG and Omniverse trees are
+helpers' writers), with hand-chosen values."""
 
 from __future__ import annotations
 
@@ -13,48 +14,27 @@ import numpy as np
 import pytest
 import tensorflow_datasets as tfds
 from conftest import run_python
+from helpers import (
+    GT_M,
+    K_D435,
+    K_L515,
+    OMNI_FILES,
+    layout_mask,
+    layout_rgb,
+    omniverse_arrays,
+    write_omniverse,
+    write_transcg,
+)
+from helpers import LAYOUT_H as H
+from helpers import LAYOUT_W as W
 
 from tdcnet_jax.commands import prepare as prepare_command
 from tdcnet_jax.data import files, layouts, prepare
 from tdcnet_jax.data import preprocess as pp
 from tdcnet_jax.errors import one_line
 
-H, W = 12, 16
-K_D435 = np.array([[9.1, 0, 8.0], [0, 9.2, 6.0], [0, 0, 1]])
-K_L515 = np.array([[6.0, 0, 7.5], [0, 6.1, 5.5], [0, 0, 1]])
-
-
-def _mask(top, left):
-    m = np.zeros((H, W), bool)
-    m[top:top + 4, left:left + 5] = True
-    return m
-
-
-def _rgb(seed):
-    return np.random.default_rng(seed).integers(0, 256, (H, W, 3)).astype(np.uint8)
-
-
 # ----------------------------------------------------------------------------------- TransCG
-
-# scene: (split, D435 views, L515 views)
-TRANSCG_SCENES = {1: ("train", [0, 3], [0]), 2: ("train", [1], []), 3: ("test", [], [2])}
-GT_M = 0.8  # every GT pixel; raw = GT + 5 mm outside the mask, 0 inside
-
-
-def write_transcg(root):
-    layouts.write_transcg_intrinsics(root, 1, K_D435)
-    layouts.write_transcg_intrinsics(root, 2, K_L515)
-    layouts.write_transcg_metadata(root, {s: {"split": sp, "D435": d, "L515": lv}
-                                          for s, (sp, d, lv) in TRANSCG_SCENES.items()})
-    for scene, (_, d435, l515) in TRANSCG_SCENES.items():
-        for camera, views, unit in ((1, d435, 1000), (2, l515, 4000)):
-            for view in views:
-                mask = _mask(scene, view + camera)
-                gt = np.full((H, W), GT_M * unit, np.uint16)
-                raw = np.where(mask, 0, (GT_M + 0.005) * unit).astype(np.uint16)
-                layouts.write_transcg_frame(root, scene, view, camera,
-                                            rgb=_rgb(100 * scene + 10 * camera + view),
-                                            depth=raw, depth_gt=gt, mask=mask)
+# helpers.write_transcg: TRANSCG_SCENES, K_D435 / K_L515, GT_M everywhere.
 
 
 @pytest.fixture(scope="module")
@@ -77,9 +57,9 @@ def test_transcg_native_units_masks_intrinsics_order(transcg_dirs):
     for ex, (scene, view, camera) in zip((train[i] for i in range(4)), ids):
         c = 1 if camera == b"D435" else 2
         s, v = int(scene[5:]), int(view)
-        mask = _mask(s, v + c)
+        mask = layout_mask(s, v + c)
         np.testing.assert_array_equal(ex["mask"][..., 0] != 0, mask)
-        np.testing.assert_array_equal(ex["rgb"], _rgb(100 * s + 10 * c + v))
+        np.testing.assert_array_equal(ex["rgb"], layout_rgb(100 * s + 10 * c + v))
         assert ex["depth_scale"] == pytest.approx(1 / 1000 if c == 1 else 1 / 4000)
         gt = pp.depth_to_metres(ex["depth_gt"][..., 0], ex["depth_scale"], 0, 10)
         raw = pp.depth_to_metres(ex["depth"][..., 0], ex["depth_scale"], 0, 10)
@@ -191,8 +171,8 @@ def test_transcg_layout_with_one_scene_and_one_camera(tmp_path):
     (src / "scene7" / "metadata.json").write_text('{"D435_valid_perspective_list": [4, 2]}')
     for view in (4, 2):
         gt = np.full((H, W), 900, np.uint16)
-        layouts.write_transcg_frame(src, 7, view, 1, rgb=_rgb(view), depth=gt, depth_gt=gt,
-                                    mask=_mask(1, 1))
+        layouts.write_transcg_frame(src, 7, view, 1, rgb=layout_rgb(view), depth=gt, depth_gt=gt,
+                                    mask=layout_mask(1, 1))
     prepare.prepare("transcg", manual_dir=src, data_dir=tmp_path / "tfds", config="native")
     builder = tfds.builder("transcg/native", data_dir=tmp_path / "tfds")
     assert {k: v.num_examples for k, v in builder.info.splits.items()} == {"train": 2}
@@ -255,15 +235,15 @@ def write_cleargrasp(root):
     for folder, n in SYN.items():
         for f in range(n):
             layouts.write_cleargrasp_synthetic_frame(
-                pathlib.Path(root) / folder, f, rgb=_rgb(f), mask=_mask(2, 3 + f),
+                pathlib.Path(root) / folder, f, rgb=layout_rgb(f), mask=layout_mask(2, 3 + f),
                 depth_gt=np.full((H, W), GT_CG, np.float32),
                 meta=SYN_META if f == 0 else {})
     for folder, n in REAL.items():
         layouts.write_cleargrasp_camera_yaml(pathlib.Path(root) / folder, 10.5, 10.7, 7.9, 6.1)
         for f in range(n):
             layouts.write_cleargrasp_real_frame(
-                pathlib.Path(root) / folder, 5 + f, rgb=_rgb(f), mask=_mask(4, 4),
-                depth=np.where(_mask(4, 4), 0, 0.7).astype(np.float32),
+                pathlib.Path(root) / folder, 5 + f, rgb=layout_rgb(f), mask=layout_mask(4, 4),
+                depth=np.where(layout_mask(4, 4), 0, 0.7).astype(np.float32),
                 depth_gt=np.full((H, W), 0.75, np.float32))
 
 
@@ -294,7 +274,7 @@ def test_cleargrasp_splits_units_holes_intrinsics(cleargrasp_dir):
         gt = pp.depth_to_metres(ex["depth_gt"][..., 0], ex["depth_scale"], 0, 10)
         np.testing.assert_allclose(gt, 3062 / 5000, rtol=1e-6)  # the R channel, not G/B (-1)
         assert abs(3062 / 5000 - GT_CG) <= 1e-4
-        mask = _mask(2, 3 + f)
+        mask = layout_mask(2, 3 + f)
         np.testing.assert_array_equal(ex["mask"][..., 0] != 0, mask)
         np.testing.assert_array_equal(ex["depth"][..., 0][mask], 0)  # holes punched
         np.testing.assert_array_equal(ex["depth"][..., 0][~mask], 3062)
@@ -313,8 +293,8 @@ def test_cleargrasp_splits_units_holes_intrinsics(cleargrasp_dir):
     np.testing.assert_allclose(ex["intrinsics_native"],
                                [[10.5, 0, 7.9], [0, 10.7, 6.1], [0, 0, 1]], rtol=1e-6)
     raw = pp.depth_to_metres(ex["depth"][..., 0], ex["depth_scale"], 0, 10)
-    np.testing.assert_allclose(raw[~_mask(4, 4)], 0.7, rtol=1e-6)
-    np.testing.assert_array_equal(raw[_mask(4, 4)], 0)
+    np.testing.assert_allclose(raw[~layout_mask(4, 4)], 0.7, rtol=1e-6)
+    np.testing.assert_array_equal(raw[layout_mask(4, 4)], 0)
     np.testing.assert_allclose(pp.depth_to_metres(ex["depth_gt"][..., 0], ex["depth_scale"],
                                                   0, 10), 0.75, rtol=1e-6)
 
@@ -376,28 +356,7 @@ def test_cleargrasp_partial_download_and_splits_from_the_command(tmp_path, capsy
 
 
 # -------------------------------------------------------------------------------- Omniverse
-
-OMNI_FILES = [f"f1/{i:03d}.h5" for i in range(6)] + [f"f2/{i:03d}.h5" for i in range(4)]
-
-
-def omniverse_arrays(i):
-    disparity = np.full((8, 10), 0.01, np.float32)  # 1 m
-    disparity[0, :] = 0.0  # -> 1e6 m, clipped to exactly 10 m
-    disparity[7, :] = 0.02  # 0.5 m
-    inst = np.zeros((3, 8, 10), np.uint8)
-    inst[0, 2:4, 1:4] = 1  # transparent
-    inst[1, 4:7, 5:9] = 1  # opaque
-    sem = np.zeros((2, 8, 10), np.uint8)
-    sem[0] = inst[1]  # label 1: opaque
-    sem[1] = inst[0]  # label 2: transparent
-    rgb = np.random.default_rng(i).integers(0, 256, (8, 10, 3)).astype(np.uint8)
-    return dict(rgb=rgb, disparity=disparity, instance_seg=inst, semantic_seg=sem,
-                focal_length=2.0, horizontal_aperture=4.0, vertical_aperture=3.0)
-
-
-def write_omniverse(root):
-    for i, name in enumerate(OMNI_FILES):
-        layouts.write_omniverse_h5(pathlib.Path(root) / name, **omniverse_arrays(i))
+# helpers.write_omniverse: OMNI_FILES of helpers.omniverse_arrays.
 
 
 def test_omniverse_split_depth_masks_instances(tmp_path):

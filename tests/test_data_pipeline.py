@@ -8,6 +8,7 @@ import json
 import numpy as np
 import pytest
 from conftest import run_python
+from helpers import write_omniverse
 
 from configs.default import get_config
 from tdcnet_jax.data import layouts, pipeline, prepare
@@ -46,8 +47,6 @@ def write_tree(root):
 
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory):
-    from test_data_builders import write_omniverse
-
     src = tmp_path_factory.mktemp("src")
     dst = tmp_path_factory.mktemp("tfds")
     write_tree(src / "transcg")

@@ -19,19 +19,16 @@ import jax
 import ml_collections
 import numpy as np
 import pytest
-from conftest import REPO_ROOT, cv2_inpainted
-from test_predict import random_variables
-from test_report import check_page
+from helpers import REPO_ROOT, check_page, cv2_inpainted, save_tiny_checkpoint
+from helpers import TINY_CKPT_HW as TINY_HW
 
 from configs import default
 from tdcnet_jax import checkpoints, evaluation
 from tdcnet_jax.checkpoints import convert
 from tdcnet_jax.data import pipeline
 from tdcnet_jax.evaluation import metrics, per_image, set_outputs, visualize
-from tdcnet_jax.models import create_model, model_config_dict
 
 SPLIT = "synthetic_transparent:test"
-TINY_HW = (48, 64)
 CONFIG_FILE = '''
 from configs import default
 
@@ -72,13 +69,10 @@ def env(tmp_path_factory) -> dict:
 
 @pytest.fixture(scope="module")
 def tiny_ckpt(env) -> pathlib.Path:
-    model = create_model(embed_dim=8, depths=(1, 1, 1, 1), num_heads=(1, 1, 1, 1), window_size=4,
-                   decoder_features=16, stem_features=8, resnet_blocks=(1, 1, 1, 1))
-    config = {"model": model_config_dict(model),
-              "data": {"image_size": list(TINY_HW), "depth_min": 0.0, "depth_max": 10.0,
-                       "depth_norm": 1.0, "eval": SPLIT},
-              "eval_batch_size": 3}
-    return checkpoints.save_model(env["root"] / "tiny", random_variables(model, 1), config)
+    """helpers' tiny checkpoint with this file's settings (not conftest's ``tiny_checkpoint``):
+    depth range [0, 10] m, weights of seed 1, the eval split and batch size in its config."""
+    return save_tiny_checkpoint(env["root"] / "tiny", depth_max=10.0, seed=1,
+                                data={"eval": SPLIT}, eval_batch_size=3)
 
 
 @pytest.fixture(scope="module")

@@ -15,71 +15,16 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import pytest
-from conftest import REPO_ROOT, cv2_inpainted, run_python
+from conftest import REPO_ROOT, run_python
+from helpers import EVAL_H as H
+from helpers import EVAL_N as N
+from helpers import EVAL_W as W
+from helpers import cv2_inpainted, eval_batches, eval_predict_fn, make_eval_data
 
 from tdcnet_jax import checkpoints, evaluation
 from tdcnet_jax.commands import cli
 from tdcnet_jax.data import files, prepare, sources
 from tdcnet_jax.evaluation import metrics, set_outputs, visualize
-
-H, W = 30, 40
-N = 7
-
-
-def make_data(n: int = N, seed: int = 0) -> dict[str, np.ndarray]:
-    """n frames: a tilted table, raised blobs (the transparent objects) with holes and wrong
-    raw depth over them, a few GT holes inside the mask; image 2 has an empty mask."""
-    rng = np.random.default_rng(seed)
-    yy, xx = np.mgrid[:H, :W]
-    data = {k: [] for k in ("rgb", "depth", "depth_gt", "mask")}
-    for i in range(n):
-        table = 0.6 + 0.004 * yy + rng.uniform(-0.002, 0.002) * xx
-        mask = np.zeros((H, W), bool)
-        if i != 2:
-            for _ in range(2):
-                r, c = rng.integers(3, H - 10), rng.integers(3, W - 12)
-                mask[r:r + rng.integers(4, 9), c:c + rng.integers(4, 11)] = True
-        gt = np.where(mask, table - rng.uniform(0.05, 0.15), table).astype(np.float32)
-        gt[mask & (rng.random((H, W)) < 0.05)] = 0.0  # missing GT inside the mask
-        raw = gt + rng.normal(0, 0.003, (H, W))
-        raw = np.where(mask, table, raw)  # the sensor sees the table through the glass
-        raw[mask & (rng.random((H, W)) < 0.5)] = 0.0  # and holes
-        raw[rng.random((H, W)) < 0.02] = 0.0
-        data["rgb"].append(rng.random((H, W, 3)))
-        data["depth"].append(raw)
-        data["depth_gt"].append(gt)
-        data["mask"].append(mask)
-    out = {k: np.stack(v).astype(np.float32) for k, v in data.items()}
-    out["mask"] = out["mask"].astype(bool)
-    return out
-
-
-def batches(data: dict, batch_size: int, with_ids: bool = False):
-    """The eval pipeline's batching: stored order, the last batch padded to full size. The
-    padding here is garbage with masks on (the pipeline's is copies with masks off), so any
-    leak of a padded row into the metrics shows."""
-    n = len(data["depth"])
-    rng = np.random.default_rng(99)
-    for start in range(0, n, batch_size):
-        rows = {k: v[start:start + batch_size] for k, v in data.items()}
-        pad = batch_size - len(rows["depth"])
-        valid = np.r_[np.ones(len(rows["depth"]), bool), np.zeros(pad, bool)]
-        if pad:
-            rows = {k: np.concatenate([v, (rng.random((pad,) + v.shape[1:]) * 3).astype(v.dtype)
-                                       if v.dtype != bool else np.ones((pad,) + v.shape[1:],
-                                                                       bool)])
-                    for k, v in rows.items()}
-        batch = {**rows, "valid": valid}
-        if with_ids:
-            ids = [f"toy:test/{start + i}" if valid[i] else "" for i in range(batch_size)]
-            yield batch, ids
-        else:
-            yield batch
-
-
-def predict_fn(batch):
-    """A known 'model': a function of the batch alone."""
-    return jnp.asarray(batch["depth_gt"]) * 1.03 + 0.02 * jnp.asarray(batch["rgb"][..., 0])
 
 
 def as_floats(tree):
@@ -88,12 +33,12 @@ def as_floats(tree):
 
 @pytest.fixture(scope="module")
 def data():
-    return make_data()
+    return make_eval_data()
 
 
 @pytest.mark.parametrize("protocol", ["official", "full"])
 def test_metrics_match_the_concatenated_data_for_any_batch_size(data, protocol):
-    pred = np.asarray(predict_fn(data))
+    pred = np.asarray(eval_predict_fn(data))
     truth = {
         "model": as_floats(metrics.compute_metrics(pred, data["depth_gt"], data["mask"],
                                                    protocol=protocol)),
@@ -105,7 +50,7 @@ def test_metrics_match_the_concatenated_data_for_any_batch_size(data, protocol):
     }
     by_size = {}
     for batch_size in (1, 3, N, N + 1):
-        by_size[batch_size] = evaluation.evaluate(predict_fn, batches(data, batch_size),
+        by_size[batch_size] = evaluation.evaluate(eval_predict_fn, eval_batches(data, batch_size),
                                                   protocol=protocol)
     for batch_size, result in by_size.items():
         assert set(result) == set(evaluation.METHODS)
@@ -125,11 +70,11 @@ def test_metrics_match_the_concatenated_data_for_any_batch_size(data, protocol):
 def test_depth_norm_reports_metres(data):
     norm = 2.0
     scaled = {**data, "depth": data["depth"] / norm, "depth_gt": data["depth_gt"] / norm}
-    plain = evaluation.evaluate(predict_fn, batches(data, 3))
+    plain = evaluation.evaluate(eval_predict_fn, eval_batches(data, 3))
     # The same model in normalized units: it sees metres / norm and answers in them.
     normed = evaluation.evaluate(
-        lambda b: predict_fn({**b, "depth_gt": b["depth_gt"] * norm}) / norm,
-        batches(scaled, 3), depth_norm=norm)
+        lambda b: eval_predict_fn({**b, "depth_gt": b["depth_gt"] * norm}) / norm,
+        eval_batches(scaled, 3), depth_norm=norm)
     for method in evaluation.METHODS:
         for name in metrics.METRIC_NAMES:
             np.testing.assert_allclose(normed[method][name], plain[method][name], rtol=1e-5,
@@ -147,7 +92,7 @@ def test_baselines_by_hand():
     raw[:2, 2:6, 4:6] = 1.08
     data = {"rgb": np.zeros((3, 8, 8, 3), np.float32), "depth": raw, "depth_gt": gt,
             "mask": mask}
-    out = evaluation.evaluate(lambda b: jnp.asarray(b["depth_gt"]), batches(data, 2),
+    out = evaluation.evaluate(lambda b: jnp.asarray(b["depth_gt"]), eval_batches(data, 2),
                               protocol="full")
     # Per masked frame: 8 pixels off by 1 m (p = 0 fails every delta), 8 by 0.08 m (ratio
     # 1.08). The empty-mask frame scores 0 everywhere and counts: averages over 3 frames.
@@ -168,16 +113,16 @@ def test_baselines_by_hand():
 
 
 def test_no_valid_image_is_an_error():
-    data = make_data(1)
-    batch = next(batches(data, 1))
+    data = make_eval_data(1)
+    batch = next(eval_batches(data, 1))
     batch["valid"] = np.zeros(1, bool)
     with pytest.raises(ValueError, match="no valid image"):
-        evaluation.evaluate(predict_fn, [batch])
+        evaluation.evaluate(eval_predict_fn, [batch])
 
 
 def test_predict_fn_of_the_wrong_shape_is_named(data):
     with pytest.raises(ValueError, match=r"predict_fn returned shape \(3, 30, 40, 1\)"):
-        evaluation.evaluate(lambda b: jnp.asarray(b["depth_gt"])[..., None], batches(data, 3))
+        evaluation.evaluate(lambda b: jnp.asarray(b["depth_gt"])[..., None], eval_batches(data, 3))
 
 
 # ------------------------------------------------------------------------------- inpainting
@@ -360,7 +305,7 @@ def test_visualize_relative_error_and_colours():
 
 
 def test_error_map_pictures(tmp_path):
-    data = make_data(5, seed=4)
+    data = make_eval_data(5, seed=4)
     # The 'model' is exact on the left half of the frame and 50 % too far on the right.
     right = np.zeros((H, W), bool)
     right[:, W // 2:] = True
@@ -371,7 +316,7 @@ def test_error_map_pictures(tmp_path):
 
     outputs = set_outputs.SetOutputs("toy:test", None, num_first=3, num_worst=0,
                                      picture_dir=tmp_path / "pics")
-    evaluation.evaluate(predict, batches(data, 2, with_ids=True), record=outputs)
+    evaluation.evaluate(predict, eval_batches(data, 2, with_ids=True), record=outputs)
     folder = tmp_path / "pics" / "toy_test"
     names = sorted(p.name for p in folder.iterdir())
     assert [n.rsplit("_rmse", 1)[0] for n in names] == [
@@ -405,25 +350,23 @@ def test_error_map_pictures(tmp_path):
 def test_global_arrays_on_two_devices_match_host_numpy():
     proc = run_python("""
         import numpy as np, jax, jax.numpy as jnp
-        from test_evaluation import make_data, batches, predict_fn
+        from helpers import TINY_MODEL, eval_batches, eval_predict_fn, make_eval_data
+        from helpers import perturbed_variables
         from tdcnet_jax import evaluation, inference
         from tdcnet_jax.runtime import sharding
         from tdcnet_jax.models import TDCNet, create_model
-        from test_predict import random_variables
         assert jax.device_count() == 2
         mesh = sharding.create_mesh()
-        data = make_data(5)
-        host = evaluation.evaluate(predict_fn, batches(data, 4))
+        data = make_eval_data(5)
+        host = evaluation.evaluate(eval_predict_fn, eval_batches(data, 4))
         glob = evaluation.evaluate(
-            jax.jit(predict_fn), ((sharding.host_to_global(b, mesh), ids)
-                                  for b, ids in batches(data, 4, with_ids=True)))
+            jax.jit(eval_predict_fn), ((sharding.host_to_global(b, mesh), ids)
+                                  for b, ids in eval_batches(data, 4, with_ids=True)))
         for m in evaluation.METHODS:
             for k in host[m]:
                 np.testing.assert_allclose(glob[m][k], host[m][k], rtol=1e-6, err_msg=m + k)
-        model = create_model(embed_dim=8, depths=(1, 1, 1, 1), num_heads=(1, 1, 1, 1),
-                       window_size=4, decoder_features=16, stem_features=8,
-                       resnet_blocks=(1, 1, 1, 1))
-        variables = random_variables(model)
+        model = create_model(**TINY_MODEL, stem_features=8, resnet_blocks=(1, 1, 1, 1))
+        variables = perturbed_variables(model)
         rng = np.random.default_rng(0)
         batch = {"rgb": rng.random((2, 32, 32, 3), np.float32),
                  "depth": rng.uniform(0.3, 1.0, (2, 32, 32)).astype(np.float32)}

@@ -15,9 +15,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import IN_CI, random_variables
-from test_bags import read_topic, write_bag
-from test_predict import synthetic_frame, write_gray, write_rgb
+from conftest import IN_CI
+from helpers import (
+    TINY_MODEL,
+    initial_variables,
+    read_topic,
+    synthetic_frame,
+    write_bag,
+    write_gray,
+    write_rgb,
+)
 
 from tdcnet_jax.models import TDCNet, create_model, model_config_dict
 
@@ -37,8 +44,8 @@ from tdcnet_jax.export import tdcnet_to_onnx  # noqa: E402
 from tdcnet_jax.export.openvino_runtime import OpenVINOModel  # noqa: E402
 from tdcnet_jax.predict import DepthCompleter  # noqa: E402
 
-TINY = dict(embed_dim=8, depths=(2, 2, 1, 1), num_heads=(1, 2, 1, 1), window_size=4,
-            decoder_features=16, stem_features=8)
+# TINY_MODEL with two Swin blocks in stages 1 and 2 and two heads in stage 2.
+EXPORT_MODEL = dict(TINY_MODEL, depths=(2, 2, 1, 1), num_heads=(1, 2, 1, 1), stem_features=8)
 
 
 def rel_err(ours, ref) -> float:
@@ -65,7 +72,7 @@ def tiny_variables(model, h, w, seed=1):
     (so that the final ReLU keeps the output)."""
     abstract = jax.eval_shape(model.init, jax.random.PRNGKey(0), jnp.zeros((1, h, w, 3)),
                               jnp.zeros((1, h, w)))
-    variables = random_variables(abstract, seed)
+    variables = initial_variables(abstract, seed)
     rng = np.random.default_rng(seed)
 
     def perturb(path, x):
@@ -96,7 +103,7 @@ def jax_forward(model, variables, rgb, depth):
           mffm_variant="paper"), (64, 96)),
 ])
 def test_tiny_export_matches_jax(tmp_path, options, hw):
-    model = create_model(**TINY, **options)
+    model = create_model(**EXPORT_MODEL, **options)
     variables = tiny_variables(model, *hw)
     rgb, depth = inputs(2, *hw)
     ref = jax_forward(model, variables, rgb, depth)
@@ -114,9 +121,9 @@ def test_tiny_export_matches_jax(tmp_path, options, hw):
 
 @pytest.fixture(scope="module")
 def tiny_ckpt(tmp_path_factory):
-    """(model, variables, config, checkpoint folder): TINY at 64 x 80, depth range [0.1, 4] m,
-    depth_norm 2."""
-    model = create_model(**TINY)
+    """(model, variables, config, checkpoint folder): EXPORT_MODEL at 64 x 80, depth range
+    [0.1, 4] m, depth_norm 2."""
+    model = create_model(**EXPORT_MODEL)
     variables = tiny_variables(model, 64, 80, seed=0)  # output > 0 on every test frame
     config = {"model": model_config_dict(model),
               "data": {"image_size": [64, 80], "depth_min": 0.1, "depth_max": 4.0,
@@ -251,7 +258,7 @@ def test_export_refuses_what_it_cannot_mirror():
     with pytest.raises(ValueError, match="only tdcnet_jax.models.TDCNet itself"):
         tdcnet_to_onnx(Variant(), {}, (64, 64))
     with pytest.raises(ValueError, match="expected at least 64x64"):
-        tdcnet_to_onnx(create_model(**TINY), {}, (48, 64))
+        tdcnet_to_onnx(create_model(**EXPORT_MODEL), {}, (48, 64))
 
 
 def test_full_model_on_the_parity_fixture(ref_cases_dir, tmp_path):

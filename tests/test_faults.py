@@ -11,16 +11,23 @@ import signal
 import subprocess
 import sys
 import time
-import zipfile
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import test_train
 from conftest import xla_flags
 from flax import struct
-from test_data_builders import H, W, _mask, _rgb, write_transcg
+from helpers import LAYOUT_H as H
+from helpers import LAYOUT_W as W
+from helpers import (
+    damage,
+    layout_mask,
+    layout_rgb,
+    tiny_train_args,
+    write_bad_downloads,
+    write_transcg,
+)
 
 from tdcnet_jax import checkpoints
 from tdcnet_jax.checkpoints import convert
@@ -31,23 +38,6 @@ from tdcnet_jax.data.cleargrasp import ClearGrasp
 REPO = pathlib.Path(__file__).resolve().parents[1]
 DAMAGES = ("weights_cut_short", "item_folder_deleted", "step_folder_emptied",
            "metadata_cut_short")
-
-
-def damage(step_dir: pathlib.Path, kind: str) -> None:
-    """What a full disk or a kill leaves in a finished step folder."""
-    if kind == "weights_cut_short":
-        data_file = max((step_dir / "model").rglob("d/*"), key=lambda p: p.stat().st_size)
-        data_file.write_bytes(data_file.read_bytes()[: data_file.stat().st_size // 2])
-    elif kind == "item_folder_deleted":
-        shutil.rmtree(step_dir / checkpoints.TRAIN_ITEM)
-    elif kind == "step_folder_emptied":
-        for p in step_dir.iterdir():
-            shutil.rmtree(p) if p.is_dir() else p.unlink()
-    elif kind == "metadata_cut_short":
-        meta = step_dir / "model" / "_METADATA"
-        meta.write_bytes(meta.read_bytes()[: meta.stat().st_size // 2])
-    else:
-        raise ValueError(kind)
 
 
 # ------------------------------------------------------------------ training checkpoints
@@ -195,39 +185,9 @@ def test_abandoned_read_callbacks_stay_off_stderr(capsys):
 # ------------------------------------------------------------------------ convert inputs
 
 
-def _bad_files(folder: pathlib.Path, torch) -> dict[str, str]:
-    """file name -> what its one-line error must say."""
-    good = folder / "good.npz"
-    np.savez(good, **{"a.weight": np.ones((64, 64), np.float32)})
-    data = good.read_bytes()
-    (folder / "cut.npz").write_bytes(data[: len(data) // 2])
-    page = b"<!DOCTYPE html><html><body>Sign in to download</body></html>"
-    (folder / "page.7z").write_bytes(page)
-    (folder / "page.npz").write_bytes(page)
-    (folder / "empty.npz").write_bytes(b"")
-    np.savez(folder / "objects.npz", a=np.array([{"x": 1}], dtype=object))
-    np.savez(folder / "wrong.npz", **{"fc.weight": np.zeros((2, 2), np.float32)})
-    torch.save({"model_state_dict": {"a": torch.ones(4096)}}, folder / "good.tar")
-    data = (folder / "good.tar").read_bytes()
-    (folder / "cut.tar").write_bytes(data[: len(data) // 2])
-    torch.save({"model_state_dict": {"a": torch.zeros(1)}, "extra": zipfile.ZipInfo("x")},
-               folder / "pickled.tar")
-    import py7zr
-
-    with py7zr.SevenZipFile(folder / "good.7z", "w") as z:
-        z.write(folder / "good.tar", "ckpt/checkpoint.tar")
-    data = (folder / "good.7z").read_bytes()
-    (folder / "cut.7z").write_bytes(data[: len(data) // 2])
-    return {"cut.npz": "not a readable .npz archive", "page.7z": "HTML",
-            "page.npz": "HTML", "empty.npz": "the file is empty",
-            "objects.npz": "holds pickled Python objects", "wrong.npz": "missing keys",
-            "cut.tar": "could not read", "pickled.tar": "pickled Python objects",
-            "cut.7z": "not a readable .7z archive"}
-
-
 def test_convert_refuses_each_bad_file_in_one_line_and_writes_nothing(tmp_path, torch_module,
                                                                       capsys):
-    cases = _bad_files(tmp_path, torch_module)
+    cases = write_bad_downloads(tmp_path, torch_module)
     for name, expected in cases.items():
         out = tmp_path / f"out_{name}"
         capsys.readouterr()
@@ -285,14 +245,14 @@ def test_cleargrasp_frame_with_files_of_different_sizes_is_refused(tmp_path, kin
     if kind == "synthetic":
         folder = tmp_path / "scene"
         layouts.write_cleargrasp_synthetic_frame(
-            folder, 0, rgb=_rgb(0), mask=_mask(2, 3),
+            folder, 0, rgb=layout_rgb(0), mask=layout_mask(2, 3),
             depth_gt=np.full((H * 2, W * 2), 0.6, np.float32))
         frame = Frame("synthetic", "scene", "000000000", "scene", "synthetic")
         wrong = folder / "depth-imgs-rectified" / "000000000-depth-rectified.exr"
     else:
         folder = tmp_path / "d435"
         layouts.write_cleargrasp_real_frame(
-            folder, 0, rgb=_rgb(0), mask=_mask(4, 4),
+            folder, 0, rgb=layout_rgb(0), mask=layout_mask(4, 4),
             depth=np.full((H, W), 0.7, np.float32), depth_gt=np.full((H, W * 2), 0.75,
                                                                       np.float32))
         layouts.write_cleargrasp_camera_yaml(folder, 10.0, 10.0, 8.0, 6.0)
@@ -333,16 +293,12 @@ def test_config_values_out_of_range_are_named(field, value, expected):
 
 # ------------------------------------------------------------------ train.py end to end
 
-# test_train.py's tiny run (the same programs: one compilation serves both files).
-TINY = [*test_train.TINY, "--config.data.synthetic.num_scenes=8",
-        "--config.data.synthetic.seed=3"]
-
-
 @pytest.fixture(scope="module")
 def train_env(synthetic_tfds):
+    """test_train.py's tiny run (the same programs: one compilation serves both files)."""
     environ = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=xla_flags(1))
     environ.pop("TDCNET_DEBUG", None)
-    return environ, TINY + [f"--config.data.data_dir={synthetic_tfds}"]
+    return environ, tiny_train_args(synthetic_tfds)
 
 
 def _train(train_env, workdir, *extra, popen=False):
@@ -509,7 +465,7 @@ def test_predict_checks_its_output_folder_before_running_the_model(tmp_path, cap
 
     checkpoint = _fake_checkpoint(tmp_path)
     rgb, depth = tmp_path / "rgb.png", tmp_path / "depth.png"
-    layouts.write_rgb(rgb, _rgb(0))
+    layouts.write_rgb(rgb, layout_rgb(0))
     layouts._png(depth, np.full((H, W), 800, np.uint16))
     a_file = tmp_path / "a_file"
     a_file.write_text("x")

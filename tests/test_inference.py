@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
-from test_predict import random_variables
+from helpers import TINY_MODEL, perturbed_variables
 
 from tdcnet_jax import inference
 from tdcnet_jax.models import create_model
 
-MODEL = create_model(embed_dim=8, depths=(1, 1, 1, 1), num_heads=(1, 1, 1, 1), window_size=4,
-               decoder_features=16, stem_features=8, resnet_blocks=(1, 1, 1, 1))
+MODEL = create_model(**TINY_MODEL, stem_features=8, resnet_blocks=(1, 1, 1, 1))
 
 
 def _batch(n):
@@ -19,7 +18,7 @@ def _batch(n):
 
 
 def test_forward_is_the_eval_mode_apply_times_depth_norm_and_traces_once_per_shape():
-    variables = random_variables(MODEL)
+    variables = perturbed_variables(MODEL)
     rgb, depth = _batch(2)
     direct = np.asarray(MODEL.apply(variables, rgb, depth, train=False))
     plain = inference.make_forward_fn(MODEL)

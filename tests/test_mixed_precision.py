@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import traverse_util
-from test_train_lib import TINY, make_batch
+from helpers import TINY_MODEL, make_batch
 
 from configs.default import get_config
 from tdcnet_jax.models import create_model
@@ -22,7 +22,7 @@ def _float_dtypes(tree) -> set[str]:
 
 def test_bf16_policy_keeps_params_statistics_and_optimizer_in_float32():
     config = get_config()
-    model = create_model(config.model, **TINY, dtype="bfloat16")
+    model = create_model(config.model, **TINY_MODEL, drop_path_rate=0.0, dtype="bfloat16")
     assert model.dtype == jnp.bfloat16
     tx, lr_fn = schedules.create_optimizer(config.optim, steps_per_epoch=10)
     batch = {k: jnp.asarray(v) for k, v in make_batch(seed=1, b=2).items()}
@@ -44,7 +44,7 @@ def test_bf16_policy_keeps_params_statistics_and_optimizer_in_float32():
 
 
 def test_state_in_bf16_is_refused():
-    model = create_model(**TINY)
+    model = create_model(**TINY_MODEL, drop_path_rate=0.0)
     variables = jax.eval_shape(model.init, jax.random.PRNGKey(0), jnp.zeros((1, 32, 32, 3)),
                                jnp.zeros((1, 32, 32)))
     variables = jax.tree.map(lambda x: jnp.zeros(x.shape, jnp.float32), variables)

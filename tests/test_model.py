@@ -8,12 +8,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import TINY_MODEL
+from helpers import TINY_MODEL
 
 from tdcnet_jax.models import MFFM, SwinBranch, create_model
 from tdcnet_jax.models.layers import BatchNorm, ConvTranspose2x2, PairedGroupConv
-
-TINY = dict(TINY_MODEL)
 
 
 def _inputs(key, b=2, h=32, w=48):
@@ -143,7 +141,7 @@ def test_drop_path_zero_is_deterministic_and_positive_rate_uses_the_rng():
 
 def test_odd_size_equals_the_crop_of_the_explicitly_padded_input():
     rgb, depth = _inputs(jax.random.PRNGKey(5), b=1, h=100, w=150)
-    model = create_model(**TINY)
+    model = create_model(**TINY_MODEL)
     variables = jax.jit(model.init)(jax.random.PRNGKey(0), rgb, depth)
     apply = jax.jit(model.apply)
     out = apply(variables, rgb, depth)
@@ -156,7 +154,7 @@ def test_odd_size_equals_the_crop_of_the_explicitly_padded_input():
 
 
 def test_initialization_follows_the_official_model():
-    model = create_model(**TINY)
+    model = create_model(**TINY_MODEL)
     params = jax.jit(model.init)(jax.random.PRNGKey(0), jnp.zeros((1, 32, 32, 3)),
                                  jnp.zeros((1, 32, 32)))["params"]
     # (leaf, expected std or uniform bound): every Conv2d N(0, 2/(k*k*out)) (TDCNet.__init__),
@@ -185,7 +183,7 @@ def test_initialization_follows_the_official_model():
 
 
 def test_input_shapes_are_checked():
-    model = create_model(**TINY)
+    model = create_model(**TINY_MODEL)
     rgb, depth = _inputs(jax.random.PRNGKey(6))
     with pytest.raises(ValueError, match=r"depth must be \(B, H, W\)"):
         model.init(jax.random.PRNGKey(0), rgb, depth[:, :16])

@@ -13,14 +13,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import TINY_MODEL, random_variables
 from flax import traverse_util
+from helpers import TINY_MODEL, initial_variables
 
 from tdcnet_jax.models import TDCNet, create_model
 from tdcnet_jax.models.fusion import MultiScaleFusion, ffm
 from tdcnet_jax.models.tdcnet import branch_input
 
-TINY = dict(TINY_MODEL)
 IN_CHANNELS = {"depth": 1, "rgb": 3, "rgbd": 4}
 
 # ------------------------------------------------------------------ counts from layer shapes
@@ -152,11 +151,12 @@ def _train_loss(model):
                          [v[1:] for v in VARIANTS], ids=[v[0] for v in VARIANTS])
 def test_variant_traces_forward_and_backward_with_the_parameter_count_of_its_layers(
         options, branches, fusion, variant):
-    model = create_model(**TINY, **options)
+    model = create_model(**TINY_MODEL, **options)
     rgb = jax.ShapeDtypeStruct((B, H, W, 3), jnp.float32)
     depth = jax.ShapeDtypeStruct((B, H, W), jnp.float32)
     variables = jax.eval_shape(model.init, jax.random.PRNGKey(0), rgb, depth)
-    assert actual_counts(variables["params"]) == expected_counts(branches, fusion, variant, **TINY)
+    assert actual_counts(variables["params"]) == expected_counts(branches, fusion, variant,
+                                                                 **TINY_MODEL)
 
     # The first layer of each branch takes that branch's input channels.
     for scope, backbone, cin in branches:
@@ -244,9 +244,10 @@ def test_bad_options_are_rejected_with_the_option_named():
              (dict(fusion="ffm", mffm_variant="paper"), "applies only to fusion='mffm'")]
     for options, message in cases:
         with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
-            jax.eval_shape(create_model(**TINY, **options).init, jax.random.PRNGKey(0), rgb, depth)
+            jax.eval_shape(create_model(**TINY_MODEL, **options).init, jax.random.PRNGKey(0), rgb,
+                           depth)
         with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
-            create_model(dict(TINY, **options))
+            create_model(dict(TINY_MODEL, **options))
     assert create_model(dict(backbone_a="swin", backbone_b="cnn")).backbone_a == "swin"
 
 
@@ -267,11 +268,11 @@ NUMERIC = [
 @pytest.mark.parametrize("options", NUMERIC, ids=["swin_depth+cnn_rgbd+ffm",
                                                   "cnn_rgbd+cnn_rgb+none"])
 def test_variant_trains_one_step_compiled(options):
-    model = create_model(**TINY, **options)
+    model = create_model(**TINY_MODEL, **options)
     k1, k2 = jax.random.split(jax.random.PRNGKey(2))
     rgb = jax.random.uniform(k1, (B, 32, 32, 3))
     depth = 0.3 + jax.random.uniform(k2, (B, 32, 32))
-    variables = random_variables(jax.eval_shape(model.init, jax.random.PRNGKey(0), rgb, depth),
+    variables = initial_variables(jax.eval_shape(model.init, jax.random.PRNGKey(0), rgb, depth),
                                   seed=3)
     grad_fn = jax.value_and_grad(_train_loss(model), has_aux=True)
     args = (variables["params"], variables["batch_stats"], rgb, depth, jax.random.PRNGKey(4))

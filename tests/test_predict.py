@@ -16,70 +16,27 @@ import sys
 import cv2
 import numpy as np
 import pytest
-from flax import traverse_util
+from helpers import K_NATIVE, synthetic_frame, write_gray, write_rgb
+from helpers import TINY_CKPT_DEPTH_MAX as DEPTH_MAX
+from helpers import TINY_CKPT_HW as MODEL_HW
 
-from tdcnet_jax import checkpoints
 from tdcnet_jax.commands.predict import main
-from tdcnet_jax.data.synthetic import scenes as synthetic_scenes
-from tdcnet_jax.data.synthetic import sensor as synthetic_sensor
 from tdcnet_jax.evaluation import visualize
-from tdcnet_jax.models import abstract_variables, create_model, model_config_dict
 from tdcnet_jax.predict import DepthCompleter
 from tdcnet_jax.predict.frames import InputError
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
-MODEL_HW = (48, 64)
-DEPTH_MAX = 2.0  # metres: the tiny checkpoint's trained range is [0, 2]
-K_NATIVE = np.array([[100.0, 0, 59.5], [0, 101.0, 44.5], [0, 0, 1]])  # for 90 x 120 frames
-
-
-def random_variables(model, seed: int = 0) -> dict:
-    """Random weights of the right shapes (init's RNG graph compiles slowly on CPU)."""
-    rng = np.random.default_rng(seed)
-    flat = traverse_util.flatten_dict(abstract_variables(model))
-    out = {}
-    for path, leaf in flat.items():
-        shape, name = leaf.shape, path[-1]
-        if name == "var":
-            value = rng.uniform(0.5, 1.5, shape)
-        elif name == "scale":
-            value = 1.0 + 0.1 * rng.standard_normal(shape)
-        elif name == "kernel":
-            value = rng.standard_normal(shape) / np.sqrt(np.prod(shape[:-1]))
-        else:
-            value = 0.05 * rng.standard_normal(shape)
-        out[path] = np.asarray(value, np.float32)
-    return traverse_util.unflatten_dict(out)
-
-
-def save_tiny_checkpoint(folder: pathlib.Path) -> pathlib.Path:
-    """folder/ckpt: a tiny TDCNet (``random_variables``), input MODEL_HW, range [0, DEPTH_MAX]."""
-    model = create_model(embed_dim=8, depths=(1, 1, 1, 1), num_heads=(1, 1, 1, 1), window_size=4,
-                         decoder_features=16, stem_features=8, resnet_blocks=(1, 1, 1, 1))
-    config = {"model": model_config_dict(model),
-              "data": {"image_size": list(MODEL_HW), "depth_min": 0.0, "depth_max": DEPTH_MAX,
-                       "depth_norm": 1.0}}
-    return checkpoints.save_model(folder / "ckpt", random_variables(model), config)
 
 
 @pytest.fixture(scope="module")
-def ckpt(tmp_path_factory) -> pathlib.Path:
-    return save_tiny_checkpoint(tmp_path_factory.mktemp("predict"))
+def ckpt(tiny_checkpoint) -> pathlib.Path:
+    """conftest's tiny checkpoint: input MODEL_HW, range [0, DEPTH_MAX]."""
+    return tiny_checkpoint
 
 
 @pytest.fixture(scope="module")
 def completer(ckpt) -> DepthCompleter:
     return DepthCompleter.from_checkpoint(ckpt)
-
-
-def synthetic_frame(seed: int, hw=(90, 120)) -> dict:
-    """A rendered D435 view: rgb (H, W, 3) uint8, depth (H, W) uint16 mm, mask (H, W) bool."""
-    rng = np.random.default_rng(seed)
-    scene = synthetic_scenes.sample_scene(rng)
-    rig = synthetic_scenes.sample_rig_pose(rng, scene)
-    view = synthetic_scenes.view_arrays(scene, rig, synthetic_sensor.D435, rng, hw)
-    assert synthetic_sensor.D435.depth_scale == 1000.0  # PNG units per metre: millimetres
-    return {"rgb": view["rgb"], "depth": view["depth"], "mask": view["mask"] > 0}
 
 
 @pytest.fixture(scope="module")
@@ -232,16 +189,6 @@ def test_colorize_depth_uses_the_given_range():
 
 
 # ----------------------------------------------------------------------------------- the CLI
-
-
-def write_rgb(path: pathlib.Path, rgb: np.ndarray) -> pathlib.Path:
-    assert cv2.imwrite(str(path), np.ascontiguousarray(rgb[..., ::-1]))  # files are B, G, R
-    return path
-
-
-def write_gray(path: pathlib.Path, image: np.ndarray) -> pathlib.Path:
-    assert cv2.imwrite(str(path), image)
-    return path
 
 
 def read_png(path: pathlib.Path) -> np.ndarray:

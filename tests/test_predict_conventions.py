@@ -19,9 +19,7 @@ import cv2
 import flax.linen as nn
 import numpy as np
 import pytest
-from test_bags import frames as bag_frames
-from test_bags import read_topic, write_bag
-from test_predict import K_NATIVE, save_tiny_checkpoint
+from helpers import K_NATIVE, bag_frames, read_topic, write_bag
 
 from tdcnet_jax.commands.predict import main
 from tdcnet_jax.data import camera, layouts
@@ -42,8 +40,9 @@ def synthetic_frame(seed: int, hw=(90, 120)) -> dict:
 
 
 @pytest.fixture(scope="module")
-def ckpt(tmp_path_factory) -> pathlib.Path:
-    return save_tiny_checkpoint(tmp_path_factory.mktemp("conv"))
+def ckpt(tiny_checkpoint) -> pathlib.Path:
+    """conftest's tiny checkpoint (the one test_predict.py reads)."""
+    return tiny_checkpoint
 
 
 @pytest.fixture(scope="module")

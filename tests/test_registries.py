@@ -10,7 +10,7 @@ import flax.linen as nn
 import jax
 import numpy as np
 import pytest
-from conftest import random_variables
+from helpers import initial_variables
 
 from configs.default import get_config
 from tdcnet_jax import checkpoints, data
@@ -93,7 +93,7 @@ def test_an_old_checkpoint_with_flat_branch_fields_loads(tmp_path):
     grouped = create_model(embed_dim=8, decoder_features=16, branches={
         "cnn": {"blocks_per_stage": (1, 1, 1, 1), "stem_features": 8},
         "swin": {"depths": (1, 1, 1, 1), "num_heads": (1, 1, 1, 1), "window_size": 4}})
-    variables = random_variables(abstract_variables(grouped), seed=0)
+    variables = initial_variables(abstract_variables(grouped), seed=0)
     path = checkpoints.save_model(tmp_path / "old", variables, {
         "model": old_model, "data": {"image_size": [32, 32], "depth_min": 0.0, "depth_max": 2.0}})
     model, loaded, _ = checkpoints.load(path)

@@ -8,15 +8,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import TINY_MODEL, random_variables
 from flax import traverse_util
-from test_train_lib import make_batch
+from helpers import TINY_MODEL, initial_variables, make_batch
 
 from configs.default import get_config
 from tdcnet_jax.models import create_model
 from tdcnet_jax.training import steps
 
-TINY = dict(TINY_MODEL, stem_features=8, resnet_blocks=(1, 1, 1, 1), drop_path_rate=0.3)
+# TINY_MODEL with one block per ResNet stage and stochastic depth on.
+MODEL_KW = dict(TINY_MODEL, stem_features=8, resnet_blocks=(1, 1, 1, 1), drop_path_rate=0.3)
 
 
 def _loss_and_grads(model, variables, batch):
@@ -33,12 +33,12 @@ def _loss_and_grads(model, variables, batch):
 @pytest.mark.slow
 def test_remat_gives_the_same_loss_and_gradients():
     batch = {k: jnp.asarray(v) for k, v in make_batch(seed=5, b=2).items()}
-    plain = create_model(**TINY)
+    plain = create_model(**MODEL_KW)
     sample = (jax.random.PRNGKey(0), batch["rgb"][:1], batch["depth"][:1])
-    variables = random_variables(jax.eval_shape(plain.init, *sample), seed=0)
+    variables = initial_variables(jax.eval_shape(plain.init, *sample), seed=0)
     loss0, grads0, stats0, _ = _loss_and_grads(plain, variables, batch)
     # Every block recomputed in the backward pass: the strongest policy.
-    model = create_model(**TINY, remat="nothing_saveable")
+    model = create_model(**MODEL_KW, remat="nothing_saveable")
     # Same parameter tree: remat changes how, not what, the network computes.
     assert (jax.tree.structure(jax.eval_shape(model.init, *sample))
             == jax.tree.structure(variables))
@@ -67,7 +67,7 @@ def _train_step_temp_bytes(remat: str, memory_optimized: bool) -> int:
     from tdcnet_jax.training import schedules
 
     config = get_config()
-    model = create_model(**TINY, remat=remat)
+    model = create_model(**MODEL_KW, remat=remat)
     tx, lr_fn = schedules.create_optimizer(config.optim, steps_per_epoch=10)
     state = jax.eval_shape(lambda: steps.create_train_state(
         model, tx, jax.random.PRNGKey(0), (64, 64), lr_fn=lr_fn))

@@ -2,14 +2,14 @@
 preview's colour bars, progress reporting.
 
 Truths used: means and sorts computed here with numpy / ``sorted`` on the same values; Python's
-``html.parser`` and the file system for the page; pixels of a headless-Chromium screenshot for
-what the page shows; OpenCV's colour-map ends for the colour bars.
+``html.parser`` and the file system for the page (``helpers.check_page``); pixels of a
+headless-Chromium screenshot for what the page shows; OpenCV's colour-map ends for the colour
+bars.
 """
 
 from __future__ import annotations
 
 import functools
-import html.parser
 import io
 import os
 import pathlib
@@ -21,6 +21,7 @@ import jax
 import numpy as np
 import pytest
 from conftest import _missing
+from helpers import check_page
 
 from tdcnet_jax.evaluation import per_image, report, visualize
 from tdcnet_jax.runtime import progress
@@ -83,49 +84,6 @@ def test_worst_frames_are_the_highest_rmse_ones_ties_in_order():
         assert [f[0] for f in frames] == want[:k]
         assert [f[2] for f in frames] == [f"picture {i}" for i in want[:k]]
         assert len(made) <= 40 and (k == 0) == (not made)
-
-
-class _PageCheck(html.parser.HTMLParser):
-    """Collects links and checks that every non-void element is closed in order."""
-
-    VOID = {"meta", "img", "br", "link", "hr", "input"}
-
-    def __init__(self):
-        super().__init__()
-        self.stack, self.links, self.errors, self.text = [], [], [], []
-
-    def handle_starttag(self, tag, attrs):
-        attrs = dict(attrs)
-        for key in ("href", "src"):
-            if key in attrs:
-                self.links.append(attrs[key])
-        if tag not in self.VOID:
-            self.stack.append(tag)
-
-    def handle_endtag(self, tag):
-        if not self.stack or self.stack[-1] != tag:
-            self.errors.append(f"</{tag}> closes {self.stack[-1:] or 'nothing'}")
-        else:
-            self.stack.pop()
-
-    def handle_data(self, data):
-        self.text.append(data)
-
-
-def check_page(path: pathlib.Path) -> _PageCheck:
-    """report.html parses, closes every element and links only files that exist."""
-    text = path.read_text(encoding="utf-8")
-    assert text.startswith("<!DOCTYPE html>")
-    page = _PageCheck()
-    page.feed(text)
-    page.close()
-    assert not page.errors and not page.stack, (page.errors, page.stack)
-    import urllib.parse
-
-    for link in page.links:
-        assert not urllib.parse.urlparse(link).scheme and not link.startswith("/"), link
-        assert (path.parent / urllib.parse.unquote(link)).is_file(), link
-    return page
 
 
 def chromium() -> str:

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from conftest import xla_flags
 from flax import traverse_util
-from test_report import check_page
+from helpers import check_page, tiny_train_args
 
 from tdcnet_jax import checkpoints
 from tdcnet_jax.evaluation import per_image
@@ -29,22 +29,17 @@ from tdcnet_jax.evaluation import per_image
 pytestmark = pytest.mark.slow  # train.py end to end, as a user runs it
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-# The smoke-run variant of the main job (configs/synthetic.py's VARIANTS["tiny"]).
-TINY = ["--config", f"{REPO / 'configs' / 'synthetic.py'}:tiny"]
 
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory, synthetic_tfds):
     root = tmp_path_factory.mktemp("train")
-    data_dir = synthetic_tfds
     # JAX_COMPILATION_CACHE_DIR (set by conftest) is shared with the subprocesses.
     environ = dict(os.environ, JAX_PLATFORMS="cpu",
                    XLA_FLAGS=xla_flags(1))
     environ.pop("TDCNET_DEBUG", None)
     return {"root": root, "env": environ,
-            "args": TINY + [f"--config.data.data_dir={data_dir}",
-                            "--config.data.synthetic.num_scenes=8",
-                            "--config.data.synthetic.seed=3"]}
+            "args": tiny_train_args(synthetic_tfds)}
 
 
 def _cmd(env, workdir, *extra):

@@ -1,4 +1,5 @@
-"""The jitted train step, and the shared eval forward, on a tiny TDCNet (32 x 32, batch 4).
+"""The jitted train step, and the shared eval forward, on a tiny TDCNet (32 x 32, batch 4:
+helpers.make_batch).
 
 Compiling TDCNet's backward pass dominates this file's time, so one train step and one eval
 step are compiled for the whole module and every test reuses them (same shapes, same static
@@ -9,74 +10,36 @@ import threading
 
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
 import pytest
-from conftest import REPO_ROOT, TINY_MODEL, run_python
+from conftest import REPO_ROOT, run_python
+from helpers import (
+    BATCH,
+    STEPS_PER_EPOCH,
+    TINY_MODEL,
+    make_batch,
+    make_eval_step,
+    one_drop_optim_config,
+)
+from helpers import BATCH_H as H
+from helpers import BATCH_W as W
 
 from configs.default import get_config
-from tdcnet_jax import inference
 from tdcnet_jax.evaluation import metrics
 from tdcnet_jax.models import create_model
 from tdcnet_jax.objective import losses
 from tdcnet_jax.training import schedules, steps
 
-H = W = 32
-BATCH = 4
-STEPS_PER_EPOCH = 150
-TINY = dict(TINY_MODEL, drop_path_rate=0.0)
-
-
-def make_batch(seed=0, b=BATCH, h=H, w=W):
-    """A smooth synthetic scene: a tilted plane with a bump, holes in the raw depth."""
-    rng = np.random.default_rng(seed)
-    u = np.arange(w)[None, None, :] / w
-    v = np.arange(h)[None, :, None] / h
-    tilt = rng.uniform(-0.3, 0.3, (b, 1, 1))
-    gt = 0.8 + tilt * u + 0.2 * v + 0.1 * np.exp(-((u - 0.5) ** 2 + (v - 0.5) ** 2) / 0.05)
-    gt = gt.astype(np.float32)
-    mask = np.zeros((b, h, w), bool)
-    mask[:, 8:24, 6:26] = True
-    depth = np.where(mask | (rng.uniform(size=gt.shape) < 0.1), 0.0, gt).astype(np.float32)
-    dilated = mask.copy()
-    dilated[:, 8] = dilated[:, 23] = False
-    dilated[:, :, 6] = dilated[:, :, 25] = False
-    k = np.array([[40.0, 0, w / 2], [0, 40.0, h / 2], [0, 0, 1]], np.float32)
-    return dict(rgb=rng.uniform(size=(b, h, w, 3)).astype(np.float32), depth=depth,
-                depth_gt=gt, mask=mask, loss_mask=mask, loss_mask_dilated=dilated,
-                intrinsics=np.tile(k, (b, 1, 1)), valid=np.ones(b, bool))
-
-
-def _optim_config():
-    cfg = ml_collections.ConfigDict(dict(get_config().optim))
-    cfg.lr_milestones = (1,)  # one lr drop, at step STEPS_PER_EPOCH
-    cfg.lr_gamma = 0.5
-    return cfg
-
 
 @pytest.fixture(scope="module")
 def setup(four_devices):  # starts the 4-device subprocess first
     cfg = get_config()
-    tx, lr_fn = schedules.create_optimizer(_optim_config(), STEPS_PER_EPOCH)
-    state = steps.create_train_state(create_model(**TINY), tx, jax.random.PRNGKey(0), (H, W),
-                                         lr_fn=lr_fn)
+    tx, lr_fn = schedules.create_optimizer(one_drop_optim_config(), STEPS_PER_EPOCH)
+    state = steps.create_train_state(create_model(**TINY_MODEL, drop_path_rate=0.0), tx,
+                                     jax.random.PRNGKey(0), (H, W), lr_fn=lr_fn)
     return dict(state=state, step=steps.make_train_step(cfg.loss), loss_config=cfg.loss,
-                eval_step=make_eval_step(create_model(**TINY), cfg.loss))
-
-
-def make_eval_step(model, loss_config, mesh=None):
-    """The eval forward (``inference.make_forward_fn``) with the batch's metric and loss sums."""
-    forward = inference.make_forward_fn(model, mesh=mesh)
-
-    def eval_step(state, batch):
-        pred = forward({"params": state.params, "batch_stats": state.batch_stats},
-                       batch["rgb"], batch["depth"])
-        sums = metrics.metric_sums(pred, batch["depth_gt"], batch["mask"], batch.get("valid"),
-                                   protocol="full")
-        sums.update(losses.loss_sums(pred, batch, loss_config))
-        return pred, sums
-
-    return eval_step
+                eval_step=make_eval_step(create_model(**TINY_MODEL, drop_path_rate=0.0),
+                                         cfg.loss))
 
 
 def fresh(state):
@@ -187,7 +150,8 @@ MULTI_DEVICE = """
 import sys
 import jax, jax.numpy as jnp, numpy as np
 sys.path.insert(0, "tests")
-from test_train_lib import TINY, H, W, STEPS_PER_EPOCH, make_batch, _optim_config, make_eval_step
+from helpers import BATCH_H as H, BATCH_W as W
+from helpers import STEPS_PER_EPOCH, TINY_MODEL, make_batch, make_eval_step, one_drop_optim_config
 from configs.default import get_config
 from tdcnet_jax.runtime import sharding
 from tdcnet_jax.training import schedules, steps
@@ -195,13 +159,13 @@ from tdcnet_jax.models import TDCNet, create_model
 
 assert jax.device_count() == 4
 cfg = get_config()
-tx, lr_fn = schedules.create_optimizer(_optim_config(), STEPS_PER_EPOCH)
+tx, lr_fn = schedules.create_optimizer(one_drop_optim_config(), STEPS_PER_EPOCH)
 mesh = sharding.create_mesh()
-state = steps.create_train_state(create_model(**TINY), tx, jax.random.PRNGKey(0), (H, W),
-                                     lr_fn=lr_fn, mesh=mesh)
+state = steps.create_train_state(create_model(**TINY_MODEL, drop_path_rate=0.0), tx,
+                                 jax.random.PRNGKey(0), (H, W), lr_fn=lr_fn, mesh=mesh)
 out = {f"init_{i}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(state.params))}
 step = steps.make_train_step(cfg.loss, mesh=mesh)
-eval_step = make_eval_step(create_model(**TINY), cfg.loss, mesh=mesh)
+eval_step = make_eval_step(create_model(**TINY_MODEL, drop_path_rate=0.0), cfg.loss, mesh=mesh)
 losses = []
 for i in range(3):
     state, metrics = step(state, sharding.host_to_global(make_batch(seed=i), mesh), 0.0)

@@ -7,14 +7,15 @@ import ml_collections
 import numpy as np
 import optax
 import pytest
-from conftest import TINY_MODEL
 from flax import traverse_util
+from helpers import TINY_MODEL
 
 from tdcnet_jax import checkpoints
 from tdcnet_jax.models import abstract_variables, create_model, model_config_dict
 from tdcnet_jax.training import warm_start
 
-TINY = dict(TINY_MODEL, stem_features=8, resnet_blocks=(1, 1, 1, 1), drop_path_rate=0.0)
+# TINY_MODEL with one block per ResNet stage and no stochastic depth.
+MODEL_KW = dict(TINY_MODEL, stem_features=8, resnet_blocks=(1, 1, 1, 1), drop_path_rate=0.0)
 HW = (32, 32)
 
 
@@ -34,7 +35,7 @@ def save(path, model, variables):
 
 @pytest.fixture(scope="module")
 def source(tmp_path_factory):
-    model = create_model(**TINY)
+    model = create_model(**MODEL_KW)
     variables = numbered_variables(model, 1)
     return save(tmp_path_factory.mktemp("ws") / "src", model, variables), variables
 
@@ -46,8 +47,8 @@ def _flat(tree):
 def test_strict_state_equals_the_checkpoint_with_a_fresh_optimizer(source):
     path, variables = source
     tx = optax.adamw(1e-3)
-    state, report = warm_start.warm_start_state(create_model(**TINY), tx, jax.random.PRNGKey(0), HW,
-                                                path)
+    state, report = warm_start.warm_start_state(create_model(**MODEL_KW), tx, jax.random.PRNGKey(0),
+                                                HW, path)
     for name in ("params", "batch_stats"):
         got, want = _flat(getattr(state, name)), _flat(variables[name])
         assert got.keys() == want.keys()
@@ -63,7 +64,7 @@ def test_strict_state_equals_the_checkpoint_with_a_fresh_optimizer(source):
 
 def test_mismatch_names_the_first_parameter_in_one_line(source):
     path, _ = source
-    wider = create_model(**{**TINY, "decoder_features": 24})
+    wider = create_model(**{**MODEL_KW, "decoder_features": 24})
     with pytest.raises(warm_start.WarmStartError) as info:
         warm_start.warm_start_state(wider, optax.adamw(1e-3), jax.random.PRNGKey(0), HW, path)
     message = str(info.value)
@@ -73,7 +74,7 @@ def test_mismatch_names_the_first_parameter_in_one_line(source):
 
 def test_not_strict_takes_what_matches_and_reports_the_rest(source):
     path, variables = source
-    variant = create_model(**{**TINY, "backbone_a": "swin"})  # the Swin + Swin ablation row
+    variant = create_model(**{**MODEL_KW, "backbone_a": "swin"})  # the Swin + Swin ablation row
     tx, rng = optax.adamw(1e-3), jax.random.PRNGKey(0)
     state, report = warm_start.warm_start_state(variant, tx, rng, HW, path, strict=False)
     fresh = _flat(abstract_variables(variant)["params"])
@@ -101,7 +102,7 @@ def test_not_strict_takes_what_matches_and_reports_the_rest(source):
 
 def test_not_strict_reports_unused_tensors(source):
     path, variables = source
-    variant = create_model(**{**TINY, "fusion": "none"})  # an ablation without the MFFM chain
+    variant = create_model(**{**MODEL_KW, "fusion": "none"})  # an ablation without the MFFM chain
     fresh = _flat(abstract_variables(variant)["params"])
     src = _flat(variables["params"])
     missing_in_variant = ["params/" + "/".join(k) for k in src if k not in fresh]
@@ -134,7 +135,7 @@ def test_converted_official_checkpoint_at_step_0_and_a_mismatched_config(tmp_pat
             np.testing.assert_array_equal(got[key], want[key])
     assert int(state.step) == 0 and not report.initialised
     with pytest.raises(warm_start.WarmStartError) as info:
-        warm_start.warm_start_state(create_model(**TINY), optax.adamw(1e-4),
+        warm_start.warm_start_state(create_model(**MODEL_KW), optax.adamw(1e-4),
                                     jax.random.PRNGKey(0), HW, out)
     assert "\n" not in str(info.value) and "in the checkpoint" in str(info.value)
 
@@ -163,7 +164,7 @@ def test_trainer_init_from_three_steps_and_resume_wins(tmp_path, source, capsys)
     path, variables = source
     _tiny_folder(tmp_path / "captures")
     config = default.get_config()
-    config.model = ml_collections.ConfigDict(model_config_dict(create_model(**TINY)))
+    config.model = ml_collections.ConfigDict(model_config_dict(create_model(**MODEL_KW)))
     config.init_from = str(path)
     config.data.train, config.data.eval = "rgbd_folder:train", "rgbd_folder:test"
     config.data.manual_dir.rgbd_folder = str(tmp_path / "captures")
