@@ -14,9 +14,11 @@ import urllib.parse
 import zipfile
 
 import cv2
+import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
+from flax import struct as flax_struct
 from flax import traverse_util
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -535,3 +537,41 @@ def write_bad_downloads(folder: pathlib.Path, torch) -> dict[str, str]:
             "objects.npz": "holds pickled Python objects", "wrong.npz": "missing keys",
             "cut.tar": "could not read", "pickled.tar": "pickled Python objects",
             "cut.7z": "not a readable .7z archive"}
+
+
+class BagCompleter:
+    """The API's contract with a known answer: depth 0 -> 1.0 m, measured depth + 1 cm."""
+
+    calls = 0
+
+    def __call__(self, rgbs, depths):
+        BagCompleter.calls += 1
+        return [np.where(d > 0, d + 0.01, 1.0).astype(np.float32) for d in depths]
+
+
+# ----------------------------------------------------------- train-state checkpoints
+
+@flax_struct.dataclass
+class FakeState:  # the fields TrainCheckpointManager saves of a steps.TrainState
+    params: dict
+    batch_stats: dict
+    opt_state: dict
+    step: jax.Array
+    rng: jax.Array
+    skipped_steps: jax.Array
+
+
+def fake_state(seed: int) -> FakeState:
+    rng = np.random.default_rng(seed)
+    return FakeState(params={"conv": {"kernel": jnp.asarray(rng.normal(size=(3, 3, 4, 8)),
+                                                         jnp.float32),
+                                   "bias": jnp.asarray(rng.normal(size=(8,)), jnp.float32)}},
+                  batch_stats={"bn": {"mean": jnp.asarray(rng.normal(size=(8,)), jnp.float32)}},
+                  opt_state={"mu": jnp.asarray(rng.normal(size=(8,)), jnp.float32)},
+                  step=jnp.asarray(seed, jnp.int32), rng=jnp.asarray([seed, 1], jnp.uint32),
+                  skipped_steps=jnp.asarray(0, jnp.int32))
+
+
+def assert_same_tree(a: FakeState, b: FakeState) -> None:
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

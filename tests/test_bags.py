@@ -6,21 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from helpers import BAG_K as K
-from helpers import bag_frames, read_topic, ros_header, ros_image, write_bag
+from helpers import BagCompleter, bag_frames, read_topic, ros_header, ros_image, write_bag
 from rosbags.highlevel import AnyReader  # the test extra installs rosbags
 from rosbags.typesys import Stores, get_typestore
 
 from tdcnet_jax.predict import ros_bags
-
-
-class Completer:
-    """The API's contract with a known answer: depth 0 -> 1.0 m, measured depth + 1 cm."""
-
-    calls = 0
-
-    def __call__(self, rgbs, depths):
-        Completer.calls += 1
-        return [np.where(d > 0, d + 0.01, 1.0).astype(np.float32) for d in depths]
 
 
 @pytest.mark.parametrize("ros1", [False, True], ids=["ros2", "ros1"])
@@ -31,7 +21,7 @@ def test_roundtrip_one_completed_message_per_pair(tmp_path, ros1, encoding):
                     depth_enc="32FC1" if encoding == "16UC1" else "16UC1")
     dst = tmp_path / ("out.bag" if ros1 else "out")
     lines = []
-    summary = ros_bags.complete_bag(Completer(), src, dst, out_encoding=encoding, batch_size=2,
+    summary = ros_bags.complete_bag(BagCompleter(), src, dst, out_encoding=encoding, batch_size=2,
                                 log=lines.append)
     assert summary.pairs == 3 and summary.out_topic == "/camera/completed_depth/image_raw"
     assert lines[:3] == ["color topic: /camera/color/image_raw (realsense-ros name)",
@@ -64,7 +54,7 @@ def test_copy_through_and_ros2_wrapper_names(tmp_path):
                     depth_topic="/camera/camera/aligned_depth_to_color/image_raw",
                     info_topic="/camera/camera/color/camera_info")
     dst = tmp_path / "out"
-    summary = ros_bags.complete_bag(Completer(), src, dst, copy_input=True, log=lambda s: None)
+    summary = ros_bags.complete_bag(BagCompleter(), src, dst, copy_input=True, log=lambda s: None)
     assert summary.out_topic == "/camera/camera/completed_depth/image_raw"
     raw_in = read_topic(src, "/camera/camera/color/image_raw")
     raw_out = read_topic(dst, "/camera/camera/color/image_raw")
@@ -85,10 +75,10 @@ def test_topics_by_type_and_ambiguity(tmp_path):
     two = write_bag(tmp_path / "two", False, color_topic="/cam/rgb", depth_topic="/cam/depth",
                     info_topic="/cam/info", extra_depth_topic="/cam/depth_raw")
     with pytest.raises(ros_bags.BagError, match="several depth Image topics.*--depth_topic"):
-        ros_bags.complete_bag(Completer(), two, tmp_path / "o2", log=lambda s: None)
+        ros_bags.complete_bag(BagCompleter(), two, tmp_path / "o2", log=lambda s: None)
     assert not (tmp_path / "o2").exists()
-    summary = ros_bags.complete_bag(Completer(), two, tmp_path / "o3", depth_topic="/cam/depth_raw",
-                                log=lambda s: None)
+    summary = ros_bags.complete_bag(BagCompleter(), two, tmp_path / "o3",
+                                    depth_topic="/cam/depth_raw", log=lambda s: None)
     assert summary.pairs == 3
 
 
@@ -97,12 +87,12 @@ def test_pairing_tolerance_and_bad_outputs(tmp_path):
     assert ros_bags.pair_by_stamp([0, 4], [2], 10) == [(0, 0)]  # each depth used once
     src = write_bag(tmp_path / "in", False)
     with pytest.raises(ros_bags.BagError, match="no colour and depth messages within 0.001 s"):
-        ros_bags.complete_bag(Completer(), src, tmp_path / "o", tolerance_s=0.001,
+        ros_bags.complete_bag(BagCompleter(), src, tmp_path / "o", tolerance_s=0.001,
                           log=lambda s: None)
     with pytest.raises(ros_bags.BagError, match="give the output as a folder name"):
-        ros_bags.complete_bag(Completer(), src, tmp_path / "o.bag", log=lambda s: None)
+        ros_bags.complete_bag(BagCompleter(), src, tmp_path / "o.bag", log=lambda s: None)
     with pytest.raises(ros_bags.BagError, match="exists already"):
-        ros_bags.complete_bag(Completer(), src, src, log=lambda s: None)
+        ros_bags.complete_bag(BagCompleter(), src, src, log=lambda s: None)
     assert not (tmp_path / "o").exists()
 
 

@@ -17,11 +17,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import xla_flags
-from flax import struct
 from helpers import LAYOUT_H as H
 from helpers import LAYOUT_W as W
 from helpers import (
+    FakeState,
+    assert_same_tree,
     damage,
+    fake_state,
     layout_mask,
     layout_rgb,
     tiny_train_args,
@@ -44,38 +46,12 @@ DAMAGES = ("weights_cut_short", "item_folder_deleted", "step_folder_emptied",
 # ------------------------------------------------------------------ training checkpoints
 
 
-@struct.dataclass
-class _State:  # the fields TrainCheckpointManager saves of a steps.TrainState
-    params: dict
-    batch_stats: dict
-    opt_state: dict
-    step: jax.Array
-    rng: jax.Array
-    skipped_steps: jax.Array
-
-
-def _state(seed: int) -> _State:
-    rng = np.random.default_rng(seed)
-    return _State(params={"conv": {"kernel": jnp.asarray(rng.normal(size=(3, 3, 4, 8)),
-                                                         jnp.float32),
-                                   "bias": jnp.asarray(rng.normal(size=(8,)), jnp.float32)}},
-                  batch_stats={"bn": {"mean": jnp.asarray(rng.normal(size=(8,)), jnp.float32)}},
-                  opt_state={"mu": jnp.asarray(rng.normal(size=(8,)), jnp.float32)},
-                  step=jnp.asarray(seed, jnp.int32), rng=jnp.asarray([seed, 1], jnp.uint32),
-                  skipped_steps=jnp.asarray(0, jnp.int32))
-
-
-def _save_steps(directory: pathlib.Path) -> dict[int, _State]:
-    states = {2: _state(2), 4: _state(4)}
+def _save_steps(directory: pathlib.Path) -> dict[int, FakeState]:
+    states = {2: fake_state(2), 4: fake_state(4)}
     with checkpoints.TrainCheckpointManager(directory) as ckpt:
         for step, state in states.items():
             ckpt.save(step, state, {"model": {}}, {"next_batch": step}, {"epochs_done": step})
     return states
-
-
-def _assert_same(a: _State, b: _State) -> None:
-    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 @pytest.mark.parametrize("kind", DAMAGES)
@@ -88,8 +64,8 @@ def test_damaged_newest_step_is_set_aside_and_the_previous_one_restored(tmp_path
     with checkpoints.TrainCheckpointManager(directory) as ckpt:
         lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
         assert ckpt.latest_step() == 2 and ckpt.all_steps() == [2]
-        restored, data_state, host = ckpt.restore(2, _state(99))
-    _assert_same(restored, states[2])  # exactly what the run saved at step 2
+        restored, data_state, host = ckpt.restore(2, fake_state(99))
+    assert_same_tree(restored, states[2])  # exactly what the run saved at step 2
     assert data_state == {"next_batch": 2} and host == {"epochs_done": 2}
     assert len(lines) == 1, lines
     assert str(directory / "4") in lines[0] and "resuming from step 2" in lines[0]
@@ -105,9 +81,9 @@ def test_damaged_newest_step_is_set_aside_and_the_previous_one_restored(tmp_path
 def test_resume_with_another_model_names_the_fields_that_differ(tmp_path):
     directory = tmp_path / "checkpoints"
     with checkpoints.TrainCheckpointManager(directory) as ckpt:
-        ckpt.save(2, _state(2), {"model": {"embed_dim": 8, "branches": {"swin": {"depths": [1]}}}},
-                  {}, {})
-    wider = _state(3).replace(params={"conv": {"kernel": jnp.zeros((3, 3, 4, 16)),
+        ckpt.save(2, fake_state(2),
+                  {"model": {"embed_dim": 8, "branches": {"swin": {"depths": [1]}}}}, {}, {})
+    wider = fake_state(3).replace(params={"conv": {"kernel": jnp.zeros((3, 3, 4, 16)),
                                                "bias": jnp.zeros((16,))}})
     with checkpoints.TrainCheckpointManager(directory) as ckpt:
         with pytest.raises(checkpoints.CheckpointError) as e:
@@ -125,7 +101,7 @@ def test_a_save_cut_off_before_its_rename_is_invisible(tmp_path, monkeypatch):
     assert atomicity_defaults.get_default_temporary_path_class(directory) is \
         atomicity.AtomicRenameTemporaryPath
     with checkpoints.TrainCheckpointManager(directory) as ckpt:
-        ckpt.save(2, _state(2), {"model": {}}, {}, {})
+        ckpt.save(2, fake_state(2), {"model": {}}, {}, {})
 
     async def killed(self):  # every item written, the final rename never happens
         raise KeyboardInterrupt("killed during the save")
@@ -133,14 +109,14 @@ def test_a_save_cut_off_before_its_rename_is_invisible(tmp_path, monkeypatch):
     monkeypatch.setattr(atomicity.AtomicRenameTemporaryPath, "finalize", killed)
     ckpt = checkpoints.TrainCheckpointManager(directory)
     with pytest.raises(BaseException, match="killed during the save"):
-        ckpt.save(4, _state(4), {"model": {}}, {}, {})
+        ckpt.save(4, fake_state(4), {"model": {}}, {}, {})
     monkeypatch.undo()
     assert any(".orbax-checkpoint-tmp" in p.name for p in directory.iterdir())
     with checkpoints.TrainCheckpointManager(directory) as again:
         assert again.all_steps() == [2] and again.set_aside == []
-        restored, _, _ = again.restore(2, _state(0))
-        again.save(4, _state(4), {"model": {}}, {}, {})  # orbax's cleanup is done by then
-    _assert_same(restored, _state(2))
+        restored, _, _ = again.restore(2, fake_state(0))
+        again.save(4, fake_state(4), {"model": {}}, {}, {})  # orbax's cleanup is done by then
+    assert_same_tree(restored, fake_state(2))
     assert sorted(p.name for p in directory.iterdir()) == ["2", "4"]  # the leftover is gone
 
 
@@ -437,7 +413,8 @@ def test_train_refuses_a_workdir_that_is_a_file(train_env, tmp_path):
 def _fake_checkpoint(tmp_path) -> pathlib.Path:
     directory = tmp_path / "run" / "checkpoints"
     with checkpoints.TrainCheckpointManager(directory) as ckpt:
-        ckpt.save(2, _state(2), {"model": {"no_such_attribute": 1}, "data": DATA_CONFIG}, {}, {})
+        ckpt.save(2, fake_state(2), {"model": {"no_such_attribute": 1}, "data": DATA_CONFIG},
+                  {}, {})
     return directory / "2"
 
 

@@ -10,8 +10,7 @@ import threading
 
 import numpy as np
 import pytest
-from test_bags import Completer, write_bag
-from test_predict import K_NATIVE, save_tiny_checkpoint, synthetic_frame, write_gray, write_rgb
+from helpers import K_NATIVE, BagCompleter, synthetic_frame, write_bag, write_gray, write_rgb
 
 from tdcnet_jax.commands import predict as predict_command
 from tdcnet_jax.data import camera
@@ -249,8 +248,8 @@ def test_atomic_path_renames_whole_files_and_leaves_nothing_on_error(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def ckpt(tmp_path_factory) -> pathlib.Path:
-    return save_tiny_checkpoint(tmp_path_factory.mktemp("pipelined"))
+def ckpt(tiny_checkpoint) -> pathlib.Path:
+    return tiny_checkpoint
 
 
 def _files(folder: pathlib.Path) -> dict:
@@ -354,7 +353,7 @@ def test_bags_written_byte_for_byte_as_the_plain_loop(tmp_path, ros1, copy_input
     outs = []
     for depth in (0, 2):
         dst = tmp_path / (f"out{depth}.bag" if ros1 else f"out{depth}")
-        summary = ros_bags.complete_bag(Completer(), src, dst, copy_input=copy_input,
+        summary = ros_bags.complete_bag(BagCompleter(), src, dst, copy_input=copy_input,
                                         batch_size=batch_size, log=lambda s: None,
                                         pipeline_depth=depth)
         assert summary.pairs == 5
@@ -377,7 +376,7 @@ def test_bag_an_error_in_the_model_removes_the_output(tmp_path, depth):
         calls.append(len(rgbs))
         if len(calls) == 2:
             raise error
-        return Completer()(rgbs, depths)
+        return BagCompleter()(rgbs, depths)
 
     with pytest.raises(Boom) as raised:
         ros_bags.complete_bag(complete, src, tmp_path / "out", log=lambda s: None,

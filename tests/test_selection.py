@@ -5,7 +5,7 @@ slice is one line saying what to set."""
 from __future__ import annotations
 
 import pytest
-from test_faults import _assert_same, _state, damage
+from helpers import assert_same_tree, damage, fake_state
 
 from tdcnet_jax import checkpoints
 from tdcnet_jax.data import pipeline
@@ -13,7 +13,7 @@ from tdcnet_jax.errors import UserError
 
 
 def _save(ckpt, step, metric=None):
-    ckpt.save(step, _state(step), {"model": {}}, {"next_batch": step}, {"epochs_done": step},
+    ckpt.save(step, fake_state(step), {"model": {}}, {"next_batch": step}, {"epochs_done": step},
               None if metric is None else {checkpoints.VAL_METRIC: metric})
 
 
@@ -31,8 +31,8 @@ def test_the_best_step_survives_a_restart_and_is_named(tmp_path):
         _save(ckpt, 4, 0.4)
         _save(ckpt, 5)
         assert ckpt.all_steps() == [0, 5] and ckpt.metric(5) is None
-        restored, _, host = ckpt.restore(0, _state(9))
-    _assert_same(restored, _state(0))
+        restored, _, host = ckpt.restore(0, fake_state(9))
+    assert_same_tree(restored, fake_state(0))
     assert host == {"epochs_done": 0}
 
 
@@ -72,7 +72,7 @@ def test_without_validation_metrics_the_latest_step_and_a_model_checkpoint_itsel
         for step in (1, 2, 3):
             _save(ckpt, step)
     assert checkpoints.resolve(directory).name == "3"
-    state = _state(1)
+    state = fake_state(1)
     single = checkpoints.save_model(tmp_path / "converted", {"params": state.params,
                                                              "batch_stats": state.batch_stats},
                                     {"model": {}})

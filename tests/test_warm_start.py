@@ -10,7 +10,7 @@ import numpy as np
 import optax
 import pytest
 from flax import traverse_util
-from helpers import TINY_MODEL
+from helpers import TINY_MODEL, initial_variables
 
 from tdcnet_jax import checkpoints
 from tdcnet_jax.commands import convert as convert_command
@@ -207,7 +207,7 @@ def _finetune_config(tmp_path, synthetic_tfds, lr):
     config.checkpoint_every_steps = 1000
     config.eval_baselines, config.num_eval_pictures, config.num_worst_pictures = "", 0, 0
     model = create_model(config.model)
-    variables = random_variables(abstract_variables(model), 0)
+    variables = initial_variables(abstract_variables(model), 0)
     init = checkpoints.save_model(
         tmp_path / "init", variables,
         {"model": model_config_dict(model), "data": {"image_size": list(config.data.image_size),
