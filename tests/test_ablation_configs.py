@@ -159,11 +159,11 @@ def test_a_variant_trains_and_its_checkpoint_restores_it(synthetic_tfds, tmp_pat
     config = _tiny(load("backbone_swin_swin"), synthetic_tfds)
     summary = trainer.train_and_evaluate(config, tmp_path, max_steps=2)
     assert summary["step"] == 2
-    steps = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
-    losses = [s["train/loss"] for s in steps if "train/loss" in s]
+    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    losses = [s["train/loss"] for s in records if "train/loss" in s]
     assert len(losses) == 2 and np.all(np.isfinite(losses))
-    assert [s["train/skipped"] for s in steps if "train/skipped" in s] == [0.0, 0.0]
-    assert all(s["train/grad_norm"] > 0 for s in steps if "train/grad_norm" in s)
+    assert [s["train/skipped"] for s in records if "train/skipped" in s] == [0.0, 0.0]
+    assert all(s["train/grad_norm"] > 0 for s in records if "train/grad_norm" in s)
     model, variables, saved = checkpoints.load(tmp_path)
     assert (model.backbone_a, model.backbone_b) == ("swin", "swin")
     assert saved["model"]["backbone_a"] == "swin"

@@ -143,7 +143,8 @@ def test_wheel_with_train_has_the_commands_and_every_config_by_name(train_bin, t
     # table with each of its rows.
     from tdcnet_jax.configs import ablation  # noqa: PLC0415
 
-    names = sorted(p.stem for p in (REPO_ROOT / "configs").glob("*.py") if p.stem != "__init__")
+    names = sorted(p.stem for p in (REPO_ROOT / "configs").glob("*.py")
+                   if "\ndef get_config(" in p.read_text())  # not __init__ or validation
     values = [n for n in names if n != "ablation"] + [f"ablation:{r}" for r in ablation.ROWS]
     loaded = run([str(train_bin / "python"), "-c", textwrap.dedent(f"""
         import json, sys
@@ -168,7 +169,9 @@ def test_wheel_with_train_has_the_commands_and_every_config_by_name(train_bin, t
 
 def test_config_names_become_the_packaged_files_and_paths_stay(tmp_path):
     folder = pathlib.Path(configs.__file__).parent
-    assert configs.names() == sorted(p.stem for p in folder.glob("*.py") if p.stem != "__init__")
+    assert configs.names() == sorted(p.stem for p in folder.glob("*.py")
+                                     if "\ndef get_config(" in p.read_text())
+    assert "validation" not in configs.names() and "transcg" in configs.names()
     assert configs.with_config_files(["prog", "--config", "transcg", "--workdir", "w"]) == [
         "prog", "--config", f"{folder / 'transcg.py'}", "--workdir", "w"]
     assert configs.with_config_files(["prog", "--config=ablation:fusion_none"]) == [

@@ -18,8 +18,10 @@ FOLDER = pathlib.Path(__file__).resolve().parent
 
 
 def names() -> list[str]:
-    """The configs' names (their module names), sorted."""
-    return sorted(p.stem for p in FOLDER.glob("*.py") if not p.stem.startswith("_"))
+    """The configs' names (the modules here that define ``get_config``; ``validation`` is the
+    configs' checker, not a config), sorted."""
+    return sorted(p.stem for p in FOLDER.glob("*.py")
+                  if not p.stem.startswith("_") and "\ndef get_config(" in p.read_text())
 
 
 def config_file(value: str) -> str:

@@ -15,6 +15,8 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from tdcnet_jax.errors import UserError
+
 DATA_AXIS = "data"
 
 
@@ -34,15 +36,15 @@ def replicated_sharding(mesh: Mesh) -> NamedSharding:
 
 
 def check_batch_size(global_batch_size: int, mesh: Mesh) -> None:
-    """Raises ValueError unless the global batch splits evenly over devices and processes."""
+    """Raises UserError unless the global batch splits evenly over devices and processes."""
     n_dev = mesh.devices.size
     if global_batch_size % n_dev:
-        raise ValueError(
+        raise UserError(
             f"batch size {global_batch_size} is not divisible by the {n_dev} devices of the mesh; "
             f"use a multiple of {n_dev}"
         )
     if global_batch_size % jax.process_count():
-        raise ValueError(
+        raise UserError(
             f"batch size {global_batch_size} is not divisible by {jax.process_count()} processes"
         )
 
