@@ -192,20 +192,25 @@ def _predict(argv, mode, out):
     return depths
 
 
+def _cli_inputs(tmp_path, mode: str) -> list[str]:
+    """The predict CLI's input flags for ``mode``: a ROS 2 bag of three 12 x 16 frames, or
+    rendered D435 views of two sizes (one frame, or folders of three in batches of 2)."""
+    if mode == "bag":
+        return ["--bag", str(write_bag(tmp_path / "in", ros1=False))]
+    frames = [synthetic_frame(s, hw) for s, hw in ((3, (60, 80)), (4, (45, 61)), (5, (60, 80)))]
+    for sub in ("rgb", "depth"):
+        (tmp_path / sub).mkdir()
+    for i, f in enumerate(frames[:1] if mode == "frame" else frames):
+        write_rgb(tmp_path / "rgb" / f"{i}.png", f["rgb"])
+        write_gray(tmp_path / "depth" / f"{i}.png", f["depth"])
+    name = "0.png" if mode == "frame" else ""  # the file, or the folder
+    return ["--rgb", str(tmp_path / "rgb" / name), "--depth", str(tmp_path / "depth" / name),
+            "--batch_size", "2"]
+
+
 @pytest.mark.parametrize("mode", ["frame", "folders", "bag"])
 def test_predict_cli_openvino_backend_matches_jax(tiny_ckpt, exported, tmp_path, capsys, mode):
-    if mode == "bag":  # three 12 x 16 frames (ROS 2)
-        inputs = ["--bag", str(write_bag(tmp_path / "in", ros1=False))]
-    else:  # rendered D435 views of two sizes (folders: three frames, batches of 2)
-        frames = [synthetic_frame(s, hw) for s, hw in ((3, (60, 80)), (4, (45, 61)), (5, (60, 80)))]
-        for sub in ("rgb", "depth"):
-            (tmp_path / sub).mkdir()
-        for i, f in enumerate(frames[:1] if mode == "frame" else frames):
-            write_rgb(tmp_path / "rgb" / f"{i}.png", f["rgb"])
-            write_gray(tmp_path / "depth" / f"{i}.png", f["depth"])
-        name = "0.png" if mode == "frame" else ""  # the file, or the folder
-        inputs = ["--rgb", str(tmp_path / "rgb" / name), "--depth", str(tmp_path / "depth" / name),
-                  "--batch_size", "2"]
+    inputs = _cli_inputs(tmp_path, mode)
 
     def run(name, *flags):
         out = tmp_path / name
@@ -369,18 +374,7 @@ def test_depth_completer_on_onnxruntime(tiny_ckpt, exported):
 @pytest.mark.parametrize("mode", ["frame", "folders", "bag"])
 def test_predict_cli_onnxruntime_backend_matches_jax(tiny_ckpt, exported, tmp_path, capsys,
                                                      mode):
-    if mode == "bag":  # three 12 x 16 frames (ROS 2)
-        flags = ["--bag", str(write_bag(tmp_path / "in", ros1=False))]
-    else:  # rendered D435 views of two sizes (folders: three frames, batches of 2)
-        frames = [synthetic_frame(s, hw) for s, hw in ((3, (60, 80)), (4, (45, 61)), (5, (60, 80)))]
-        for sub in ("rgb", "depth"):
-            (tmp_path / sub).mkdir()
-        for i, f in enumerate(frames[:1] if mode == "frame" else frames):
-            write_rgb(tmp_path / "rgb" / f"{i}.png", f["rgb"])
-            write_gray(tmp_path / "depth" / f"{i}.png", f["depth"])
-        name = "0.png" if mode == "frame" else ""  # the file, or the folder
-        flags = ["--rgb", str(tmp_path / "rgb" / name), "--depth", str(tmp_path / "depth" / name),
-                 "--batch_size", "2"]
+    flags = _cli_inputs(tmp_path, mode)
 
     def run(name, *backend):
         out = tmp_path / name
