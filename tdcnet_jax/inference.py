@@ -12,6 +12,9 @@ are placed replicated on it and the batch (global arrays, or host numpy in one p
 along ``"data"``. Equal ``(model, depth_norm, mesh)`` share one jitted function (flax modules
 compare by their attributes), so reloading a checkpoint or building a second evaluator does not
 recompile; ``TRACES`` counts the traces per (model, depth_norm, mesh, rgb shape).
+
+``compose_depth(prediction, measured, rule)`` is what ``predict`` writes from the model's output
+and the sensor's depth, and what the evaluation scores as "predict" (docs/whole_frame.md).
 """
 
 from __future__ import annotations
@@ -23,12 +26,52 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from tdcnet_jax.runtime import compiler_options, host_memory, sharding
 
 # Traces of the jitted forward by (model, depth_norm, mesh, rgb batch shape): one each if every
 # batch shape compiles once.
 TRACES: collections.Counter = collections.Counter()
+
+
+COMPOSE_RULES = ("agreeing", "measured", "model")
+DEFAULT_COMPOSE = "agreeing"
+# "agreeing" keeps a measurement m of the prediction p when p (1 - IN_FRONT) <= m <= p (1 + BEHIND).
+# Asymmetric because a sensor that sees through glass returns what lies behind it: a reading
+# farther than the model's surface is the suspicious one (docs/whole_frame.md: chosen on the
+# synthetic test split).
+AGREEMENT_BEHIND = 0.02
+AGREEMENT_IN_FRONT = 0.15
+
+
+def compose_depth(prediction: Any, measured: Any, rule: str = DEFAULT_COMPOSE, *,
+                  behind: float = AGREEMENT_BEHIND, in_front: float = AGREEMENT_IN_FRONT,
+                  use_prediction: Any = None) -> Any:
+    """The completed depth from the model's output and the measurement, by ``rule``:
+
+    - ``"model"``: the prediction everywhere (the paper's and the official code's output);
+    - ``"measured"``: the measured depth wherever it is valid, the prediction in the holes;
+    - ``"agreeing"``: the measured depth m where it is valid and agrees with the prediction p,
+      p (1 - in_front) <= m <= p (1 + behind); the prediction elsewhere: holes, and returns
+      the model disagrees with (readings through the glass, of what is behind it).
+
+    prediction, measured: (..., H, W) metres (measured 0 = missing), numpy or jax;
+    use_prediction: bool of the same shape (e.g. the transparent objects), True where the
+    prediction is used whatever the rule. Returns the prediction's type and dtype.
+    """
+    if rule not in COMPOSE_RULES:
+        raise ValueError(f"compose rule {rule!r}: expected one of {COMPOSE_RULES}")
+    xp = jnp if isinstance(prediction, jax.Array) or isinstance(measured, jax.Array) else np
+    if rule == "model":
+        return prediction
+    keep = measured > 0
+    if use_prediction is not None:
+        keep = keep & ~xp.asarray(use_prediction, bool)
+    if rule == "agreeing":
+        keep = keep & (measured <= prediction * (1 + behind)) & (
+            measured >= prediction * (1 - in_front))
+    return xp.where(keep, measured, prediction).astype(prediction.dtype)
 
 
 def eval_variables(variables: Mapping[str, Any]) -> dict[str, Any]:

@@ -62,13 +62,18 @@ def test_bare_state_dict_pth_and_npz_and_7z(tmp_path, fixture_arrays, torch_modu
     torch.save({f"module.{k}": torch.from_numpy(v) for k, v in sd.items()}, pth)
     npz = tmp_path / "weights.npz"
     np.savez(npz, **sd)
+    # The archive holds two of the tensors: LZMA-compressing the whole (incompressible, random)
+    # dict would take most of a minute and test py7zr, not the reader.
+    keys = ("resnet.conv1.weight", "decoder.up4.up_net.0.weight")
+    small = tmp_path / "small.pth"
+    torch.save({f"module.{k}": torch.from_numpy(sd[k]) for k in keys}, small)
     archive = tmp_path / "TransCG_checkpoint.7z"
     with py7zr.SevenZipFile(archive, "w") as z:
-        z.write(pth, "checkpoint/checkpoint.pth")
-    for path in (pth, npz, archive):
+        z.write(small, "checkpoint/checkpoint.pth")
+    for path, want in ((pth, set(sd)), (npz, set(sd)), (archive, set(keys))):
         loaded = convert.read_state_dict(path)
-        assert set(loaded) == set(sd), path
-        for key in ("resnet.conv1.weight", "decoder.up4.up_net.0.weight"):
+        assert set(loaded) == want, path
+        for key in keys:
             np.testing.assert_array_equal(loaded[key], sd[key])
 
 

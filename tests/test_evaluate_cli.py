@@ -124,14 +124,16 @@ def test_tiny_checkpoint_end_to_end(env, tiny_ckpt, tiny_run):
     # Prepared on first use, with the config's generator settings.
     assert (env["data_dir"] / "synthetic_transparent" / "resized").is_dir()
     assert f"{SPLIT} (4 images)" in proc.stdout
-    assert proc.stdout.count("inpainted raw depth") == 1
+    # the paper's rows, then the whole frame's
+    assert proc.stdout.count("inpainted raw depth") == 2
+    assert proc.stdout.count("predict's output") == 2
 
     content = json.loads((out / "results.json").read_text())
     meta, results = content["meta"], content["results"]
     assert meta["checkpoint"] == str(tiny_ckpt) and meta["step"] is None
     assert meta["protocol"] == "official" and meta["image_size"] == list(TINY_HW)
     assert list(results) == [SPLIT]
-    assert set(results[SPLIT]) == set(evaluation.METHODS) | {"num_images"}
+    assert set(results[SPLIT]) == set(evaluation.METHODS) | {"num_images", "whole_frame"}
     assert results[SPLIT]["num_images"] == 4
 
     # Independent truth: the pipeline at the checkpoint's image size, the model applied
@@ -148,6 +150,18 @@ def test_tiny_checkpoint_end_to_end(env, tiny_ckpt, tiny_run):
                          metrics.compute_metrics(arrays["depth"], gt, mask))
     assert_metrics_close(results[SPLIT]["inpainted_raw_depth"], metrics.compute_metrics(
         cv2_inpainted(arrays["depth"], mask), gt, mask))
+    # predict's output (the raw depth where valid, at most 2 % behind and 15 % in front of the
+    # model's), and every method again over every pixel of valid ground truth.
+    raw, pred_np = arrays["depth"], np.asarray(pred)
+    agreeing = np.where((raw > 0) & (raw <= 1.02 * pred_np) & (raw >= 0.85 * pred_np), raw,
+                        pred_np)
+    assert_metrics_close(results[SPLIT]["predict"], metrics.compute_metrics(agreeing, gt, mask),
+                         rtol=1e-5)
+    everywhere = np.ones_like(mask)
+    for method, output in (("model", pred_np), ("predict", agreeing), ("raw_depth", raw),
+                           ("inpainted_raw_depth", cv2_inpainted(raw, mask))):
+        assert_metrics_close(results[SPLIT]["whole_frame"][method],
+                             metrics.compute_metrics(output, gt, everywhere), rtol=1e-5)
 
     # Per-image file: one row per test frame, the official grid's values by hand, averaging to
     # results.json's.
@@ -164,6 +178,8 @@ def test_tiny_checkpoint_end_to_end(env, tiny_ckpt, tiny_run):
         for name in metrics.METRIC_NAMES:
             column = rows[per_image.column_name(method, name)]
             assert abs(column.mean() - results[SPLIT][method][name]) < 1e-6, (method, name)
+            column = rows[per_image.column_name(f"{method}_whole_frame", name)]
+            assert abs(column.mean() - results[SPLIT]["whole_frame"][method][name]) < 1e-6
 
     # Pictures: the first two frames, and the two of highest RMSE (hand-sorted truth), named
     # with their ids and RMSE.

@@ -39,29 +39,36 @@ def data():
 @pytest.mark.parametrize("protocol", ["official", "full"])
 def test_metrics_match_the_concatenated_data_for_any_batch_size(data, protocol):
     pred = np.asarray(eval_predict_fn(data))
-    truth = {
-        "model": as_floats(metrics.compute_metrics(pred, data["depth_gt"], data["mask"],
-                                                   protocol=protocol)),
-        "raw_depth": as_floats(metrics.compute_metrics(data["depth"], data["depth_gt"],
-                                                       data["mask"], protocol=protocol)),
-        "inpainted_raw_depth": as_floats(metrics.compute_metrics(
-            cv2_inpainted(data["depth"], data["mask"]), data["depth_gt"], data["mask"],
-            protocol=protocol)),
-    }
+    raw, gt = data["depth"], data["depth_gt"]
+    # predict's default output, written out here: the raw depth where it is valid and at most
+    # 2 % behind or 15 % in front of the model's, the model elsewhere.
+    agreeing = np.where((raw > 0) & (raw <= 1.02 * pred) & (raw >= 0.85 * pred), raw, pred)
+    outputs = {"model": pred, "predict": agreeing, "raw_depth": raw,
+               "inpainted_raw_depth": cv2_inpainted(raw, data["mask"])}
+    everywhere = np.ones_like(data["mask"])
+    truth = {m: as_floats(metrics.compute_metrics(p, gt, data["mask"], protocol=protocol))
+             for m, p in outputs.items()}
+    whole = {m: as_floats(metrics.compute_metrics(p, gt, everywhere, protocol=protocol))
+             for m, p in outputs.items()}
     by_size = {}
     for batch_size in (1, 3, N, N + 1):
         by_size[batch_size] = evaluation.evaluate(eval_predict_fn, eval_batches(data, batch_size),
                                                   protocol=protocol)
     for batch_size, result in by_size.items():
-        assert set(result) == set(evaluation.METHODS)
+        assert set(result) == set(evaluation.METHODS) | {evaluation.WHOLE_FRAME}
         for method in evaluation.METHODS:
             assert set(result[method]) == set(metrics.METRIC_NAMES)
             for name in metrics.METRIC_NAMES:
-                np.testing.assert_allclose(result[method][name], truth[method][name], rtol=2e-6,
-                                           atol=1e-7, err_msg=f"{batch_size} {method} {name}")
-                # Bit-identical across batch sizes (one image at a time, float64 sums in order).
-                assert result[method][name] == by_size[1][method][name], (batch_size, method,
-                                                                          name)
+                for got, want, first in (
+                        (result[method][name], truth[method][name], by_size[1][method][name]),
+                        (result["whole_frame"][method][name], whole[method][name],
+                         by_size[1]["whole_frame"][method][name])):
+                    np.testing.assert_allclose(got, want, rtol=2e-6, atol=1e-7,
+                                               err_msg=f"{batch_size} {method} {name}")
+                    # Bit-identical across batch sizes (one image at a time, float64 sums).
+                    assert got == first, (batch_size, method, name)
+    # The whole frame is not the mask: the raw depth is right outside the mask, wrong in it.
+    assert by_size[1]["whole_frame"]["raw_depth"]["rmse"] < by_size[1]["raw_depth"]["rmse"]
     # The three methods really differ (the baselines are not the model).
     assert by_size[1]["raw_depth"]["rmse"] > by_size[1]["inpainted_raw_depth"]["rmse"]
     assert by_size[1]["model"]["rmse"] < by_size[1]["inpainted_raw_depth"]["rmse"]
@@ -183,8 +190,10 @@ def fake_results():
            "delta_1.10": 97.86, "delta_1.25": 99.84}
     raw = {k: v * 3 for k, v in row.items()}
     inpainted = {k: v * 2 for k, v in row.items()}
-    split = {"model": row, "raw_depth": raw, "inpainted_raw_depth": inpainted, "num_images": 5}
-    other = {"model": raw, "raw_depth": raw, "inpainted_raw_depth": raw}
+    whole = {"model": inpainted, "predict": row, "raw_depth": raw, "inpainted_raw_depth": raw}
+    split = {"model": row, "predict": inpainted, "raw_depth": raw,
+             "inpainted_raw_depth": inpainted, "whole_frame": whole, "num_images": 5}
+    other = {"model": raw, "predict": raw, "raw_depth": raw, "inpainted_raw_depth": raw}
     return {"transcg:test": split, "cleargrasp:real_test": other}
 
 
@@ -194,12 +203,18 @@ def test_format_table_prints_the_papers_columns_per_split():
     assert len(blocks) == 2
     lines = blocks[0].splitlines()
     assert lines[0] == "transcg:test (5 images)"
-    assert lines[1].split() == ["RMSE", "REL", "MAE", "d1.05", "d1.10", "d1.25"]
-    assert lines[2].startswith("TDCNet ") and lines[3].startswith("raw depth ")
-    assert lines[4].startswith("inpainted raw depth ")
+    columns = ["RMSE", "REL", "MAE", "d1.05", "d1.10", "d1.25"]
+    assert lines[1].split() == ["transparent", "pixels", *columns]
+    labels = ["TDCNet", "predict's output", "raw depth", "inpainted raw depth"]
+    assert [line.split("  ")[0] for line in lines[2:6]] == labels
+    # Then the whole frame: the same rows over every valid pixel.
+    assert lines[6].split() == ["every", "valid", "pixel", *columns]
+    assert [line.split("  ")[0] for line in lines[7:]] == labels
+    assert [float(v) for v in lines[8].split()[-6:]] == [0.012, 0.017, 0.008, 92.25, 97.86,
+                                                        99.84]
     assert [float(v) for v in lines[2].split()[-6:]] == [0.012, 0.017, 0.008, 92.25, 97.86,
                                                         99.84]
-    assert [float(v) for v in lines[3].split()[-6:]] == pytest.approx(
+    assert [float(v) for v in lines[4].split()[-6:]] == pytest.approx(
         [0.036, 0.051, 0.024, 276.75, 293.58, 299.52])
     assert blocks[1].splitlines()[0] == "cleargrasp:real_test"
     # A results.json dict prints the same (its metadata is apart from the sets).
@@ -314,9 +329,11 @@ def test_error_map_pictures(tmp_path):
         gt = jnp.asarray(batch["depth_gt"])
         return jnp.where(right, 1.5 * gt, gt)
 
+    methods = ("model", "raw_depth", "inpainted_raw_depth")  # no predict: the model is shown
     outputs = set_outputs.SetOutputs("toy:test", None, num_first=3, num_worst=0,
-                                     picture_dir=tmp_path / "pics")
-    evaluation.evaluate(predict, eval_batches(data, 2, with_ids=True), record=outputs)
+                                     picture_dir=tmp_path / "pics", methods=methods)
+    evaluation.evaluate(predict, eval_batches(data, 2, with_ids=True), record=outputs,
+                        methods=methods)
     folder = tmp_path / "pics" / "toy_test"
     names = sorted(p.name for p in folder.iterdir())
     assert [n.rsplit("_rmse", 1)[0] for n in names] == [
@@ -342,6 +359,34 @@ def test_error_map_pictures(tmp_path):
             assert (err[on & right] == jet[1]).all()  # 50 % error: saturated
         grey = np.round(rgb_u8.astype(np.float32).mean(-1) / 3).astype(np.uint8)
         np.testing.assert_array_equal(err[~on][:, 0], grey[~on])
+
+
+def test_pictures_show_what_predict_writes_with_the_error_over_the_whole_frame(tmp_path):
+    data = make_eval_data(2, seed=4)
+    right = np.zeros((H, W), bool)
+    right[:, W // 2:] = True
+
+    def predict(batch):  # 50 % too far on the right half, exact on the left
+        gt = jnp.asarray(batch["depth_gt"])
+        return jnp.where(right, 1.5 * gt, gt)
+
+    outputs = set_outputs.SetOutputs("toy:test", None, num_first=2, num_worst=0,
+                                     picture_dir=tmp_path / "pics")
+    evaluation.evaluate(predict, eval_batches(data, 2), record=outputs)
+    for k, path in enumerate(sorted((tmp_path / "pics" / "toy_test").iterdir())):
+        body = cv2.imread(str(path))[visualize.TITLE_HEIGHT:, :, ::-1]
+        panels = [body[:, i * (W + 4):i * (W + 4) + W] for i in range(5)]
+        gt, raw = data["depth_gt"][k], data["depth"][k]
+        pred = np.where(right, 1.5 * gt, gt)
+        written = np.where((raw > 0) & (raw <= 1.02 * pred) & (raw >= 0.85 * pred), raw, pred)
+        np.testing.assert_array_equal(panels[2], visualize.colorize_depth(
+            written, *outputs.depth_range))
+        jet = cv2.applyColorMap(np.array([[0, 255]], np.uint8), cv2.COLORMAP_JET)[0, :, ::-1]
+        # Every valid ground-truth pixel is coloured, inside the mask and out: the right half,
+        # where predict keeps the model's 50 % error, is saturated everywhere.
+        on = gt >= 0.01
+        assert (panels[4][on & right & ~data["mask"][k]] == jet[1]).all()
+        assert (panels[4][on & right & data["mask"][k]] == jet[1]).all()
 
 
 # ------------------------------------------------------------------------- sharded batches

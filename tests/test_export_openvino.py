@@ -175,8 +175,9 @@ def test_export_cli_writes_a_self_describing_model(tiny_ckpt, exported, tmp_path
     rng = np.random.default_rng(5)
     frame_rgb = rng.integers(0, 256, (50, 70, 3), dtype=np.uint8)
     frame_depth = rng.integers(200, 3000, (50, 70)).astype(np.uint16)
-    want = jx(frame_rgb, frame_depth, depth_scale=0.001)
-    got = ov(frame_rgb, frame_depth, depth_scale=0.001)
+    # the model's output compared (the default rule's choices may flip at rounding level)
+    want = jx(frame_rgb, frame_depth, depth_scale=0.001, compose="model")
+    got = ov(frame_rgb, frame_depth, depth_scale=0.001, compose="model")
     assert got.shape == (50, 70) and rel_err(got, want) < 1e-4
 
 
@@ -194,9 +195,11 @@ def _predict(argv, mode, out):
 
 def _cli_inputs(tmp_path, mode: str) -> list[str]:
     """The predict CLI's input flags for ``mode``: a ROS 2 bag of three 12 x 16 frames, or
-    rendered D435 views of two sizes (one frame, or folders of three in batches of 2)."""
+    rendered D435 views of two sizes (one frame, or folders of three in batches of 2). The
+    backends are compared on the model's output (``--compose model``): the default rule's
+    choice between model and measurement may flip where the two differ by rounding."""
     if mode == "bag":
-        return ["--bag", str(write_bag(tmp_path / "in", ros1=False))]
+        return ["--bag", str(write_bag(tmp_path / "in", ros1=False)), "--compose", "model"]
     frames = [synthetic_frame(s, hw) for s, hw in ((3, (60, 80)), (4, (45, 61)), (5, (60, 80)))]
     for sub in ("rgb", "depth"):
         (tmp_path / sub).mkdir()
@@ -205,7 +208,7 @@ def _cli_inputs(tmp_path, mode: str) -> list[str]:
         write_gray(tmp_path / "depth" / f"{i}.png", f["depth"])
     name = "0.png" if mode == "frame" else ""  # the file, or the folder
     return ["--rgb", str(tmp_path / "rgb" / name), "--depth", str(tmp_path / "depth" / name),
-            "--batch_size", "2"]
+            "--batch_size", "2", "--compose", "model"]
 
 
 @pytest.mark.parametrize("mode", ["frame", "folders", "bag"])
@@ -359,8 +362,8 @@ def test_depth_completer_on_onnxruntime(tiny_ckpt, exported):
     rng = np.random.default_rng(5)
     frame_rgb = rng.integers(0, 256, (50, 70, 3), dtype=np.uint8)
     frame_depth = rng.integers(200, 3000, (50, 70)).astype(np.uint16)
-    want = jx(frame_rgb, frame_depth, depth_scale=0.001)
-    got = ort(frame_rgb, frame_depth, depth_scale=0.001)
+    want = jx(frame_rgb, frame_depth, depth_scale=0.001, compose="model")
+    got = ort(frame_rgb, frame_depth, depth_scale=0.001, compose="model")
     assert got.shape == (50, 70) and range_err(got, want) < TOL
     with pytest.raises(UserError, match="one set of weights"):
         DepthCompleter.from_checkpoint(exported, 3, backend="onnxruntime")

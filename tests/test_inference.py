@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import jax
 import numpy as np
+import pytest
 from helpers import TINY_MODEL, perturbed_variables
 
 from tdcnet_jax import inference
@@ -20,7 +22,10 @@ def _batch(n):
 def test_forward_is_the_eval_mode_apply_times_depth_norm_and_traces_once_per_shape():
     variables = perturbed_variables(MODEL)
     rgb, depth = _batch(2)
-    direct = np.asarray(MODEL.apply(variables, rgb, depth, train=False))
+    # the plain flax apply in eval mode, jitted without this project's wrapper or options
+    # (op by op it would compile each of its few hundred ops alone)
+    direct = np.asarray(jax.jit(lambda v, r, d: MODEL.apply(v, r, d, train=False))(
+        variables, rgb, depth))
     plain = inference.make_forward_fn(MODEL)
     np.testing.assert_allclose(np.asarray(plain(variables, rgb, depth)), direct,
                                rtol=1e-6, atol=1e-6)
@@ -33,3 +38,26 @@ def test_forward_is_the_eval_mode_apply_times_depth_norm_and_traces_once_per_sha
     again(variables, rgb, depth)
     scaled(variables, *_batch(1))
     assert inference.traces(MODEL, 2.5) == {(2, 32, 32, 3): 1, (1, 32, 32, 3): 1}
+
+
+def test_compose_depth_by_hand():
+    pred = np.array([[1.00, 1.00, 1.00, 1.00, 2.00, 0.50]], np.float32)
+    measured = np.array([[0.00, 1.01, 1.03, 0.90, 1.60, 0.52]], np.float32)
+    # agreeing: m kept where 0.85 p <= m <= 1.02 p: 1.01 (1 % behind), 0.90 (10 % in front),
+    # 0.52 (4 % behind: no); a hole, 1.03 (3 % behind) and 1.60 (20 % in front) take p.
+    np.testing.assert_array_equal(inference.compose_depth(pred, measured),
+                                  np.array([[1.00, 1.01, 1.00, 0.90, 2.00, 0.50]], np.float32))
+    np.testing.assert_array_equal(inference.compose_depth(pred, measured, "measured"),
+                                  np.array([[1.00, 1.01, 1.03, 0.90, 1.60, 0.52]], np.float32))
+    assert inference.compose_depth(pred, measured, "model") is pred
+    wide = inference.compose_depth(pred, measured, behind=0.05, in_front=0.25)
+    np.testing.assert_array_equal(wide, measured.clip(min=0) + (measured == 0) * pred)
+    objects = np.array([[False, True, False, False, False, False]])
+    np.testing.assert_array_equal(
+        inference.compose_depth(pred, measured, "agreeing", use_prediction=objects),
+        np.array([[1.00, 1.00, 1.00, 0.90, 2.00, 0.50]], np.float32))
+    # jax in, jax out, the same numbers (the evaluation composes inside its jitted metrics).
+    traced = jax.jit(lambda p, m: inference.compose_depth(p, m))(pred, measured)
+    np.testing.assert_array_equal(np.asarray(traced), inference.compose_depth(pred, measured))
+    with pytest.raises(ValueError, match="compose rule 'mean'"):
+        inference.compose_depth(pred, measured, "mean")

@@ -152,6 +152,33 @@ def test_total_loss_combines_parts_with_traced_beta():
     np.testing.assert_allclose(float(parts["loss"]), float(loss), rtol=0)
 
 
+def test_outside_weight_adds_the_depth_loss_of_the_rest_of_the_frame():
+    # 1 x 2 x 3 frame: one transparent pixel, one invalid ground-truth pixel (0.005 m < 1 cm),
+    # four valid pixels outside the mask with errors 0.1, 0.2, -0.1, 0 (hand-computed means).
+    gt = np.array([[[1.0, 1.0, 0.005], [1.0, 1.0, 1.0]]], np.float32)
+    mask = np.array([[[True, False, False], [False, False, False]]])
+    pred = gt + np.array([[[0.5, 0.1, 0.7], [0.2, -0.1, 0.0]]], np.float32)
+    batch = {"depth_gt": gt, "mask": mask, "loss_mask": mask.copy(),
+             "loss_mask_dilated": np.zeros_like(mask), "intrinsics": np.eye(3)[None],
+             "valid": np.ones(1, bool)}
+    np.testing.assert_array_equal(losses.outside_mask(batch),
+                                  [[[False, True, False], [True, True, True]]])
+    expected_outside = (0.01 + 0.04 + 0.01 + 0.0) / 4
+    np.testing.assert_allclose(float(losses.outside_depth_loss(pred, batch)), expected_outside,
+                               rtol=1e-5)
+    paper = ml_collections.ConfigDict(dict(depth_loss="l2", huber_k=0.1, outside_weight=0.0))
+    weighted = ml_collections.ConfigDict(dict(depth_loss="l2", huber_k=0.1, outside_weight=2.0))
+    loss_paper, parts_paper = losses.total_loss(jnp.asarray(pred), batch, 0.1, paper)
+    loss_weighted, parts = losses.total_loss(jnp.asarray(pred), batch, 0.1, weighted)
+    assert "outside_depth_loss" not in parts_paper
+    np.testing.assert_allclose(float(loss_paper), 0.25, rtol=1e-5)  # the masked pixel's 0.5^2
+    np.testing.assert_allclose(float(parts["outside_depth_loss"]), expected_outside, rtol=1e-5)
+    np.testing.assert_allclose(float(loss_weighted), 0.25 + 2.0 * expected_outside, rtol=1e-5)
+    # Padding examples add nothing to the outside term either.
+    batch["valid"] = np.zeros(1, bool)
+    assert float(losses.outside_depth_loss(pred, batch)) == 0.0
+
+
 def test_bad_inputs_are_clear_errors():
     batch = _wavy_batch()
     with pytest.raises(ValueError, match="unknown depth loss 'l3'"):

@@ -105,20 +105,59 @@ def test_prediction_is_upsampled_bilinearly(completer):
     rgb_in, depth_in = completer.model_inputs(completer.prepare(f["rgb"], f["depth"]))
     small = completer.predict_model_size(rgb_in[None], depth_in[None])[0].astype(np.float64)
     expected = _bilinear_x2(MODEL_HW[0]) @ small @ _bilinear_x2(MODEL_HW[1]).T
-    np.testing.assert_allclose(completer(f["rgb"], f["depth"]), expected, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(completer(f["rgb"], f["depth"], compose="model"), expected,
+                               rtol=1e-5, atol=1e-6)
 
 
 def test_keep_measured_outside_the_mask(completer, frame):
     depth = frame["depth"].copy()
     depth[10, 10:20] = 2500  # 2.5 m, beyond the trained range: missing, never kept
-    plain = completer(frame["rgb"], depth)
+    plain = completer(frame["rgb"], depth, compose="model")
     out = completer(frame["rgb"], depth, keep_measured=True, mask=frame["mask"])
     keep = (depth > 0) & (depth <= 2000) & ~frame["mask"]
     assert keep.sum() > 1000 and (~keep).sum() > 100
     np.testing.assert_array_equal(out[keep], depth[keep].astype(np.float32) / 1000)
     np.testing.assert_array_equal(out[~keep], plain[~keep])
-    with pytest.raises(ValueError, match="keep_measured"):
-        completer(frame["rgb"], depth, mask=frame["mask"])
+    np.testing.assert_array_equal(
+        completer(frame["rgb"], depth, compose="measured", mask=frame["mask"]), out)
+    with pytest.raises(ValueError, match="compose='model' returns the prediction everywhere"):
+        completer(frame["rgb"], depth, compose="model", mask=frame["mask"])
+    with pytest.raises(ValueError, match="keep_measured=True is compose='measured'"):
+        completer(frame["rgb"], depth, compose="agreeing", keep_measured=True)
+    with pytest.raises(ValueError, match="compose 'both': expected one of"):
+        completer(frame["rgb"], depth, compose="both")
+
+
+def test_default_keeps_the_measured_depth_where_it_agrees_with_the_model(completer, frame):
+    # A known model-size prediction (0.8 m everywhere, so its upsampling is 0.8 m too) and
+    # measurements 1 % behind and 10 % in front of it (kept), 5 % behind and 20 % in front
+    # (not kept: the model's depth is written).
+    depth = frame["depth"].copy()
+    depth[5, :40], depth[6, :40], depth[7, :40], depth[8, :40] = 808, 720, 840, 640
+    prediction = np.full(MODEL_HW, 0.8, np.float32)
+    p = np.float32(0.8)
+    metres = depth.astype(np.float32) / 1000
+    frame_in = completer.prepare(frame["rgb"], depth)
+    out = completer.finish(frame_in, prediction)
+    valid = (depth > 0) & (depth <= 2000)
+    agrees = valid & (metres <= 1.02 * p) & (metres >= 0.85 * p)
+    assert agrees[5:7, :40].all() and not agrees[7:9, :40].any()
+    assert (valid & ~agrees).sum() > 1000  # the scene itself is not at 0.8 m
+    np.testing.assert_array_equal(out[agrees], metres[agrees])
+    np.testing.assert_array_equal(out[~agrees], p)
+    np.testing.assert_array_equal(completer.finish(frame_in, prediction, "model"),
+                                  np.full(depth.shape, p))
+    np.testing.assert_array_equal(completer.finish(frame_in, prediction, "measured"),
+                                  np.where(valid, metres, p))
+    # A mask overrides the measurement: the masked pixels are the model's.
+    masked = completer.finish(completer.prepare(frame["rgb"], depth, mask=frame["mask"]),
+                              prediction)
+    np.testing.assert_array_equal(masked[frame["mask"]], p)
+    np.testing.assert_array_equal(masked[~frame["mask"]], out[~frame["mask"]])
+    # The API's call is finish() of the model's own prediction.
+    model_size = completer.predict_frames([frame_in])[0]
+    np.testing.assert_array_equal(completer(frame["rgb"], depth),
+                                  completer.finish(frame_in, model_size))
 
 
 def test_batches_match_single_frames_and_compile_once_per_shape(completer):

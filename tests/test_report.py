@@ -219,15 +219,19 @@ def test_set_outputs_write_every_frame_and_the_k_worst_pictures(tmp_path):
     raw = np.where(mask, 0.0, gt).astype(np.float32)
     rgb = rng.random((n, h, w, 3)).astype(np.float32)
     ids = [f"scene{i}/D435" for i in range(n)]
-    outputs = set_outputs.SetOutputs("a:test", tmp_path, num_first=2, num_worst=k)
+    methods = ("model", "raw_depth", "inpainted_raw_depth")
+    outputs = set_outputs.SetOutputs("a:test", tmp_path, num_first=2, num_worst=k,
+                                     methods=methods)
     per_image_fn = jax.jit(functools.partial(metrics.per_image_metrics, protocol="full"))
     counts_fn = jax.jit(functools.partial(metrics.masked_pixel_counts, protocol="full"))
     for s in range(0, n, b):  # the last batch padded with copies marked invalid
         rows = [min(i, n - 1) for i in range(s, s + b)]
         valid = np.array([i < n for i in range(s, s + b)])
-        per = {m: {key: np.asarray(v) for key, v in per_image_fn(
-            p[rows], gt[rows], mask[rows]).items()}
-            for m, p in (("model", pred), ("raw_depth", raw), ("inpainted_raw_depth", gt))}
+        per = {}
+        for m, p in (("model", pred), ("raw_depth", raw), ("inpainted_raw_depth", gt)):
+            for name, region in ((m, mask[rows]), (f"{m}_whole_frame", np.ones_like(mask[rows]))):
+                per[name] = {key: np.asarray(v) for key, v in per_image_fn(
+                    p[rows], gt[rows], region).items()}
         counts = np.asarray(counts_fn(gt[rows], mask[rows]))
         samples = {"rgb": rgb[rows], "depth": raw[rows], "depth_gt": gt[rows],
                    "model": pred[rows], "mask": mask[rows]}
@@ -242,6 +246,9 @@ def test_set_outputs_write_every_frame_and_the_k_worst_pictures(tmp_path):
     assert back["id"] == ids
     np.testing.assert_array_equal(back["masked_pixels"], m.sum(axis=(1, 2)))
     np.testing.assert_allclose(back["model_rmse"], rmse, rtol=1e-5, atol=1e-7)
+    # the whole-frame columns: every pixel of valid ground truth (here all of them)
+    np.testing.assert_allclose(back["model_whole_frame_rmse"],
+                               np.sqrt(np.mean((pred - gt) ** 2, axis=(1, 2))), rtol=1e-5)
     whole = per_image_fn(pred, gt, mask)  # one call on the whole set, no batches
     for key in metrics.METRIC_NAMES:
         want = np.mean(np.asarray(whole[key], np.float64))  # the summary's float64 mean

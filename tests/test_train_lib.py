@@ -120,7 +120,7 @@ def test_tiny_model_overfits_one_batch(setup):
     state = fresh(setup["state"])
     batch = make_batch(seed=1)
     first = None
-    for _ in range(300):
+    for _ in range(120):  # the loss falls 10x by step ~50 (100x by ~100)
         state, out = setup["step"](state, batch, 0.1)
         first = float(out["loss"]) if first is None else first
     last = float(out["loss"])

@@ -74,7 +74,7 @@ from typing import Literal, get_args
 import jax
 import numpy as np
 
-from tdcnet_jax import checkpoints
+from tdcnet_jax import checkpoints, inference
 from tdcnet_jax.commands import cli
 from tdcnet_jax.data import camera, preprocess
 from tdcnet_jax.evaluation import visualize
@@ -138,7 +138,7 @@ class PredictOptions:
     bgr: bool = False
     depth_scale: str | None = None
     intrinsics: str | None = None
-    keep_measured: bool = False
+    compose: str = inference.DEFAULT_COMPOSE  # inference.COMPOSE_RULES
     # the outputs
     clip: tuple[float, float] | None = None  # metres
     ply_upsampling: PlyUpsampling = "nearest"
@@ -228,11 +228,16 @@ def parse_options(argv: Sequence[str] | None) -> PredictOptions:
                      help="32FC1 metres (NaN = none) or 16UC1 millimetres (0 = none)")
     bag.add_argument("--copy_input", action="store_true",
                      help="also copy every input message into the output bag")
+    parser.add_argument("--compose", default=None, choices=inference.COMPOSE_RULES,
+                        help="the output from the model's and the measured depth: 'agreeing' "
+                             "(default) keeps the measured depth where it is valid and agrees "
+                             "with the model, 'measured' wherever it is valid, 'model' the "
+                             "network's output alone (the official code's)")
     parser.add_argument("--keep_measured", action="store_true",
-                        help="keep the measured depth where it is valid (and outside --mask)")
+                        help="the same as --compose measured")
     parser.add_argument("--mask", default=None,
-                        help="with --keep_measured: image (or folder) non-zero where the "
-                             "prediction must be used, e.g. the transparent objects")
+                        help="image (or folder) non-zero where the prediction must be used, "
+                             "e.g. the transparent objects (not with --compose model)")
     parser.add_argument("--batch_size", type=int, default=1, help="frames per model call")
     parser.add_argument("--preview_range", default=None,
                         help="MIN,MAX metres of the preview's depth colours (default: per "
@@ -245,8 +250,12 @@ def parse_options(argv: Sequence[str] | None) -> PredictOptions:
         parser.error("give --rgb and --depth (or --bag)")
     if args.bag is not None and (args.rgb or args.depth or args.mask):
         parser.error("--bag replaces --rgb, --depth and --mask")
-    if args.mask and not args.keep_measured:
-        parser.error("--mask is only used with --keep_measured")
+    if args.keep_measured and args.compose not in (None, "measured"):
+        parser.error(f"--keep_measured is --compose measured, not --compose {args.compose}")
+    compose = "measured" if args.keep_measured else (args.compose or inference.DEFAULT_COMPOSE)
+    if args.mask and compose == "model":
+        parser.error("--mask marks where the measured depth is overridden: --compose model "
+                     "uses the prediction everywhere")
     if args.batch_size < 1:
         parser.error(f"--batch_size {args.batch_size}: expected >= 1")
     if args.backend == "jax" and args.precision is not None:
@@ -265,7 +274,7 @@ def parse_options(argv: Sequence[str] | None) -> PredictOptions:
         rgb=_path(args.rgb), depth=_path(args.depth),
         mask=pathlib.Path(args.mask) if args.mask else None, bag=_path(args.bag),
         bgr=args.bgr, depth_scale=args.depth_scale, intrinsics=args.intrinsics,
-        keep_measured=args.keep_measured,
+        compose=compose,
         clip=_metres_range("--clip", args.clip, non_negative=True),
         ply_upsampling=args.ply_upsampling,
         preview_range=_metres_range("--preview_range", args.preview_range, non_negative=False),
@@ -419,7 +428,7 @@ def run_frames(options: PredictOptions, cache: pathlib.Path | None) -> None:
     jobs[0].out.parent.mkdir(parents=True, exist_ok=True)
     _warm(completer, options.batch_size, options.precision, options.ckpt, cache)
     said: set = set()
-    batch_size, keep_measured = options.batch_size, options.keep_measured
+    batch_size, compose = options.batch_size, options.compose
 
     def read(chunk: list[frame_files.Job]) -> tuple[list, list[tuple[Frame, str]]]:
         return chunk, [frame_files.load_frame(job, scales, depth_range, options.color_order)
@@ -434,11 +443,11 @@ def run_frames(options: PredictOptions, cache: pathlib.Path | None) -> None:
             _say_scale(frame, source, said)
             if frame.nonfinite:
                 print(f"{job.depth}: {frame.nonfinite} NaN/inf pixels read as missing depth")
-            depth = completer.finish(frame, p, keep_measured)
+            depth = completer.finish(frame, p, compose)
             cloud = None
             if cam is not None:
                 cloud = camera.point_cloud(
-                    completer.finish(frame, p, keep_measured, options.ply_upsampling),
+                    completer.finish(frame, p, compose, options.ply_upsampling),
                     frame.rgb, ks[frame.hw], options.clip)
             write_outputs(job, frame, depth, options.preview_range, cloud)
             bar.write(f"{job.out}  ({hw_text(frame.hw)}, completed depth "
@@ -500,7 +509,7 @@ def run_bag(options: PredictOptions, cache: pathlib.Path | None) -> None:
 
     def complete(rgbs, depths):
         return completer(list(rgbs), list(depths), batch_size=options.batch_size,
-                         keep_measured=options.keep_measured)
+                         compose=options.compose)
 
     try:
         summary = ros_bags.complete_bag(

@@ -85,6 +85,10 @@ def get_config() -> ml_collections.ConfigDict:
     config.loss = ml_collections.ConfigDict()
     config.loss.depth_loss = "l2"  # "l2" (paper), "l1" (official configs), "huber"
     config.loss.huber_k = 0.1
+    # Weight of the same depth loss over the valid pixels outside the transparent mask, which
+    # the paper leaves unconstrained (its output there is not depth a robot can use): 0 = the
+    # paper's loss.
+    config.loss.outside_weight = 0.0
     config.loss.alpha = 0.1  # smooth-loss weight before the loss-ratio rule lowers it
     config.loss.beta_mode = "adaptive"  # "adaptive" (paper) or "fixed" (beta = alpha)
     config.loss.ratio_threshold = 1.05

@@ -27,6 +27,9 @@ def get_config():
     config.data.eval = "rgbd_folder:test"
     config.data.val_fraction = 0.1  # a held-out slice of the training scenes' frames selects
     config.data.use_depth_aug = False
+    # Supervise the whole frame, not only the transparent mask (docs/whole_frame.md): the
+    # output predict writes is then right outside the objects too.
+    config.loss.outside_weight = 1.0
     config.optim.lr = 1e-4
     config.num_epochs = 10
     config.optim.lr_milestones = (7,)

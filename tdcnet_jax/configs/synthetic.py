@@ -48,6 +48,11 @@ def get_config(variant: str = ""):
     config.data.use_depth_aug = False
     config.data.num_workers = 1
 
+    # The depth loss over the rest of the frame too, so that what predict writes is right over
+    # the whole frame (docs/whole_frame.md: whole-frame RMSE 0.305 -> 0.029 m, and the paper's
+    # masked RMSE 0.049 -> 0.047 m); the paper-reproduction configs keep the paper's loss (0).
+    config.loss.outside_weight = 1.0
+
     config.model.embed_dim = 8
     config.model.branches.swin.depths = (1, 1, 1, 1)
     config.model.branches.swin.num_heads = (1, 1, 1, 1)

@@ -118,6 +118,7 @@ _CHECKS: dict[str, Callable[[Any], str | None]] = {
     "optim.lr_milestones": _ints(None, 0, ascending=True),
     "loss.depth_loss": _one_of("l2", "l1", "huber"),
     "loss.huber_k": _number(0.0, low_open=True),
+    "loss.outside_weight": _number(0.0),
     "loss.alpha": _number(0.0),
     "loss.beta_mode": _one_of("adaptive", "fixed"),
     "loss.ratio_threshold": _number(0.0, low_open=True),

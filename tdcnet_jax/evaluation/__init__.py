@@ -42,6 +42,7 @@ _EXPORTS = {
     "SELECTION_METRIC": "evaluator",
     "TABLE_COLUMNS": "results",
     "VALIDATION": "evaluator",
+    "WHOLE_FRAME": "metrics",
     "check_out_dir": "run",
     "default_out_dir": "run",
     "evaluate": "scoring",

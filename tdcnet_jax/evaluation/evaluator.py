@@ -155,8 +155,10 @@ class Evaluator:
             return None
         note = (f"Protocol {self.protocol!r}: metrics per image, then the mean over the "
                 f"images. RMSE and MAE in metres, REL relative, d1.05 / d1.10 / d1.25 in % of "
-                f"the evaluated pixels. Pictures: RGB | raw | prediction | ground truth | "
-                f"relative error (0-{100 * ERROR_MAX:.0f} %).")
+                f"the evaluated pixels: the transparent objects' (the paper's table), and every "
+                f"pixel with valid ground truth (the whole frame). Pictures: RGB | raw | "
+                f"predict's output | ground truth | relative error over the whole frame "
+                f"(0-{100 * ERROR_MAX:.0f} %).")
         return set_outputs.write_report(
             self.out_dir, self.sections, method_labels={m: METHOD_LABELS[m] for m in self.methods},
             columns=TABLE_COLUMNS, metadata=metadata, note=note)

@@ -27,6 +27,15 @@ OFFICIAL_SIZE = (144, 256)  # (H, W) of the official evaluation grid
 DELTAS = (1.05, 1.10, 1.25)
 METRIC_NAMES = ("mse", "rmse", "rel", "mae", "delta_1.05", "delta_1.10", "delta_1.25")
 PROTOCOLS = ("official", "full")
+# Beside each method's masked metrics (the paper's), the same metrics over every valid
+# ground-truth pixel (mask all True): results[set]["whole_frame"][method], per-image columns
+# <method>_whole_frame_<metric>.
+WHOLE_FRAME = "whole_frame"
+
+
+def whole_frame_name(method: str) -> str:
+    """The per-image table's name of ``method``'s whole-frame metrics."""
+    return f"{method}_{WHOLE_FRAME}"
 
 
 def nearest_resize(x: jnp.ndarray, size: tuple[int, int]) -> jnp.ndarray:

@@ -7,8 +7,10 @@
                                   first=[...])]
     report.write_report(out_dir / "report.html", sections, method_labels=..., columns=...)
 
-Per test set the page shows the summary table (the model and the two baselines), a histogram
-of per-image RMSE of the three methods (``rmse_histogram``), links to the per-image CSV, and
+Per test set the page shows the summary tables (the model, predict's output and the two
+baselines; over the transparent pixels, the paper's, and over every valid pixel, the whole
+frame, where the summary has ``<method>_whole_frame`` entries), a histogram of per-image RMSE
+of the methods (``rmse_histogram``), links to the per-image CSV, and
 the error-map pictures of the worst frames by RMSE and of the first frames, each captioned with
 its sample id and RMSE. Every link is a path relative to the page's folder, so the folder can
 be moved or copied as a whole.
@@ -29,6 +31,8 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
+
+from tdcnet_jax.evaluation.metrics import WHOLE_FRAME
 
 REPORT_FILE = "report.html"
 HISTOGRAM_COLOURS = ("#d62728", "#7f7f7f", "#1f77b4")  # model, raw depth, inpainted
@@ -117,11 +121,16 @@ def _href(target: pathlib.Path, base: pathlib.Path) -> str:
 
 
 def _table(section: SetSection, method_labels: Mapping[str, str],
-           columns: Sequence[tuple[str, str, str]]) -> list[str]:
-    lines = ["<table>", "<thead><tr><th>method</th>"
+           columns: Sequence[tuple[str, str, str]], suffix: str = "",
+           heading: str = "method") -> list[str]:
+    rows = [(f"{m}{suffix}", label) for m, label in method_labels.items()
+            if f"{m}{suffix}" in section.summary]
+    if not rows:
+        return []
+    lines = ["<table>", f"<thead><tr><th>{html.escape(heading)}</th>"
              + "".join(f"<th>{html.escape(title)}</th>" for title, _, _ in columns)
              + "</tr></thead>", "<tbody>"]
-    for method, label in method_labels.items():
+    for method, label in rows:
         values = section.summary[method]
         cells = "".join(f"<td>{html.escape(fmt.format(float(values[key])).strip())}</td>"
                         for _, key, fmt in columns)
@@ -181,7 +190,9 @@ def render_report(sections: Sequence[SetSection], base: str | os.PathLike, *,
             f"{html.escape(str(k))}: {html.escape(str(v))}" for k, v in meta) + "</p>")
     for section in sections:
         lines.append(f"<h2>{html.escape(section.name)} ({section.num_images} images)</h2>")
-        lines += _table(section, method_labels, columns)
+        lines += _table(section, method_labels, columns, heading="transparent pixels")
+        lines += _table(section, method_labels, columns, suffix=f"_{WHOLE_FRAME}",
+                        heading="every valid pixel")
         if note:
             lines.append(f'<p class="meta">{html.escape(note)}</p>')
         if section.per_image_file is not None:

@@ -3,8 +3,13 @@
 results.json keeps its metadata apart from the test sets:
 
     {"meta": {"checkpoint": ..., "step": ..., "protocol": ..., "selected_by": ..., ...},
-     "results": {"transcg:test": {"model": {...}, "raw_depth": {...},
-                                  "inpainted_raw_depth": {...}, "num_images": 130}, ...}}
+     "results": {"transcg:test": {"model": {...}, "predict": {...}, "raw_depth": {...},
+                                  "inpainted_raw_depth": {...},
+                                  "whole_frame": {"model": {...}, "predict": {...}, ...},
+                                  "num_images": 130}, ...}}
+
+Each method's metrics are the paper's, over the transparent mask; under "whole_frame" the same
+metrics over every valid ground-truth pixel.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from tdcnet_jax.evaluation.scoring import METHOD_LABELS, METHODS
+from tdcnet_jax.evaluation.scoring import METHOD_LABELS, METHODS, WHOLE_FRAME
 
 RESULTS_FILE = "results.json"
 NUM_IMAGES = "num_images"  # per set: the images evaluated
@@ -38,23 +43,29 @@ def sets_of(results: Mapping[str, Any]) -> Mapping[str, Any]:
 
 def format_table(results: Mapping[str, Any]) -> str:
     """The paper's table, one block per test set: RMSE (m), REL, MAE (m), d1.05, d1.10, d1.25
-    (%), the model's row first and the baselines below it.
+    (%), the model's row first, predict's output and the baselines below it; then the same
+    rows over every valid pixel (the whole frame) where the results have them.
 
     results: ``Evaluator.run``'s dict or a results.json dict.
     """
     name_width = max(len(v) for v in METHOD_LABELS.values())
-    header = " " * name_width + "".join(f"{title:>8}" for title, _, _ in TABLE_COLUMNS)
     blocks = []
     for split, entry in sets_of(results).items():
         count = entry.get(NUM_IMAGES)
         title = split + (f" ({count} images)" if count is not None else "")
-        lines = [title, header]
-        for method in METHODS:
-            if method not in entry:
+        lines = [title]
+        for region, values_of in (("transparent pixels", entry),
+                                  ("every valid pixel", entry.get(WHOLE_FRAME))):
+            if not values_of:
                 continue
-            values = entry[method]
-            lines.append(f"{METHOD_LABELS[method]:<{name_width}}" + "".join(
-                fmt.format(float(values[key])) for _, key, fmt in TABLE_COLUMNS))
+            lines.append(f"{region:<{name_width}}" + "".join(f"{title:>8}"
+                                                         for title, _, _ in TABLE_COLUMNS))
+            for method in METHODS:
+                if method not in values_of:
+                    continue
+                values = values_of[method]
+                lines.append(f"{METHOD_LABELS[method]:<{name_width}}" + "".join(
+                    fmt.format(float(values[key])) for _, key, fmt in TABLE_COLUMNS))
         blocks.append("\n".join(lines))
     if not blocks:
         raise ValueError("format_table: no test-set results in the given dict")
@@ -77,8 +88,9 @@ def results_dict(results: Mapping[str, Mapping[str, Any]], *,
                  checkpoint: str | os.PathLike | None = None, step: int | None = None,
                  protocol: str = "official", selected_by: str | None = None,
                  **metadata: Any) -> dict:
-    """The results.json content: ``{"meta": {...}, "results": {set: {"model", "raw_depth",
-    "inpainted_raw_depth": metrics, "num_images"}}}``. meta: checkpoint (path), step, protocol,
+    """The results.json content: ``{"meta": {...}, "results": {set: {"model", "predict",
+    "raw_depth", "inpainted_raw_depth": metrics, "whole_frame": {method: metrics},
+    "num_images"}}}``. meta: checkpoint (path), step, protocol,
     selected_by (what selected the checkpoint: e.g. the validation slice or a test set; None
     when unknown) and any ``metadata`` given (e.g. image_size)."""
     meta: dict[str, Any] = {"checkpoint": None if checkpoint is None else os.fspath(checkpoint),

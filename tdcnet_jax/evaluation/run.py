@@ -25,13 +25,12 @@ from tdcnet_jax.data import files, prepare, sources
 from tdcnet_jax.errors import UserError
 from tdcnet_jax.evaluation import metrics, results
 from tdcnet_jax.evaluation.evaluator import Evaluator, config_field
-from tdcnet_jax.evaluation.scoring import METHODS
+from tdcnet_jax.evaluation.scoring import BASELINES
 from tdcnet_jax.evaluation.set_outputs import PICTURES_FOLDER
 from tdcnet_jax.runtime import sharding
 from tdcnet_jax.runtime.output_folder import output_folder_problem
 
 DEFAULT_EVAL_BATCH = 16
-BASELINES = METHODS[1:]  # raw_depth, inpainted_raw_depth
 
 
 class EvaluationError(UserError):
@@ -45,8 +44,8 @@ class EvalSettings:
 
     splits: comma-separated test sets (``sources.parse_eval_specs``; "" = none named).
     protocol: ``metrics.PROTOCOLS``. baselines: the no-learning methods scored beside the model
-    (``BASELINES``, or fewer). num_pictures, num_worst: error-map pictures of the first and of
-    the highest-RMSE frames per set. batch_size: the eval batch.
+    and predict's output (``BASELINES``, or fewer). num_pictures, num_worst: error-map pictures
+    of the first and of the highest-RMSE frames per set. batch_size: the eval batch.
     """
 
     splits: str = ""
@@ -58,7 +57,7 @@ class EvalSettings:
 
     @property
     def methods(self) -> tuple[str, ...]:
-        return ("model", *self.baselines)
+        return ("model", "predict", *self.baselines)
 
     @classmethod
     def from_config(cls, config: Any, **given: Any) -> EvalSettings:

@@ -2,11 +2,15 @@
 
     per_method = evaluate(predict_fn, loader, protocol="official")   # {method: {metric: value}}
 
-Every method is scored with ``metrics.per_image_metrics`` (docs/protocol.md section 4: per image,
-then averaged uniformly over the images; ``valid=False`` padding left out), one image at a time
-and summed in float64, so the numbers are the same for any batch size. Methods (``METHODS``):
+Every method is scored twice with ``metrics.per_image_metrics`` (docs/protocol.md section 4:
+per image, then averaged uniformly over the images; ``valid=False`` padding left out), one image
+at a time and summed in float64, so the numbers are the same for any batch size: over the
+transparent mask (the paper's metrics) and over every valid ground-truth pixel (``WHOLE_FRAME``,
+what a grasp planner or an occupancy map reads). Methods (``METHODS``):
 
 - ``model``: ``predict_fn(batch)``, (B, H, W) in the batch's depth units (metres / depth_norm);
+- ``predict``: what ``predict`` writes, the model's output composed with the raw depth by
+  ``inference.compose_depth`` (rule ``compose``, "agreeing" by default) at model resolution;
 - ``raw_depth``: the raw input depth itself as the prediction (0 where missing);
 - ``inpainted_raw_depth``: the raw depth with every pixel that is 0 or inside the transparent
   mask filled by ``cv2.inpaint`` (Navier-Stokes, ``INPAINT_NS``, radius 5) on float32 metres at
@@ -26,15 +30,19 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
+from tdcnet_jax import inference
 from tdcnet_jax.data.preprocess import cv2  # imported there with the EXR codec enabled
 from tdcnet_jax.evaluation import metrics, set_outputs
 from tdcnet_jax.runtime import progress, sharding
 
-METHODS = ("model", "raw_depth", "inpainted_raw_depth")
-METHOD_LABELS = {"model": "TDCNet", "raw_depth": "raw depth",
+METHODS = ("model", "predict", "raw_depth", "inpainted_raw_depth")
+BASELINES = ("raw_depth", "inpainted_raw_depth")
+METHOD_LABELS = {"model": "TDCNet", "predict": "predict's output", "raw_depth": "raw depth",
                  "inpainted_raw_depth": "inpainted raw depth"}
+WHOLE_FRAME, whole_frame_name = metrics.WHOLE_FRAME, metrics.whole_frame_name
 INPAINT_RADIUS = 5  # pixels
 
 Batch = Mapping[str, Any]
@@ -158,9 +166,11 @@ def _mesh_of(*arrays: Any) -> jax.sharding.Mesh | None:
 
 @functools.lru_cache(maxsize=16)
 def _per_image_fn(protocol: str, mesh: jax.sharding.Mesh | None,
-                  methods: tuple[str, ...] = METHODS) -> Callable:
-    """Jitted: per-image metrics of every method and the evaluation mask's pixel count per
-    image, gathered (replicated) to every process.
+                  methods: tuple[str, ...] = METHODS,
+                  compose: str = inference.DEFAULT_COMPOSE) -> Callable:
+    """Jitted: per-image metrics of every method, masked and whole-frame
+    (``whole_frame_name``), and the evaluation mask's pixel count per image, gathered
+    (replicated) to every process.
 
     ``lax.map`` runs one image at a time through one compiled body, so an image's metrics are
     bit-identical whatever the batch it came in (a batched reduction is not: XLA vectorizes it
@@ -169,13 +179,16 @@ def _per_image_fn(protocol: str, mesh: jax.sharding.Mesh | None,
 
     def one_image(args):
         pred, raw, inpainted_m, gt_m, mask = (a[None] for a in args)
+        composed = inference.compose_depth(pred, raw, compose)
+        everywhere = jnp.ones_like(mask)
         out = {}
-        for method, p in (("model", pred), ("raw_depth", raw),
+        for method, p in (("model", pred), ("predict", composed), ("raw_depth", raw),
                           ("inpainted_raw_depth", inpainted_m)):
             if method not in methods:
                 continue
-            per_image = metrics.per_image_metrics(p, gt_m, mask, protocol=protocol)
-            out[method] = {k: v[0] for k, v in per_image.items()}
+            for name, region in ((method, mask), (whole_frame_name(method), everywhere)):
+                per_image = metrics.per_image_metrics(p, gt_m, region, protocol=protocol)
+                out[name] = {k: v[0] for k, v in per_image.items()}
         return out, metrics.masked_pixel_counts(gt_m, mask, protocol=protocol)[0]
 
     def fn(pred, raw, inpainted_m, gt, mask, valid, scale):
@@ -196,8 +209,8 @@ progress_bar = progress.bar  # ``evaluate``'s ``progress`` argument shadows the 
 def evaluate(predict_fn: Callable[[Batch], Any], loader: Iterable[Any], *,
              protocol: str = "official", depth_norm: float = 1.0,
              progress: str | None = None, methods: Sequence[str] = METHODS,
-             record: set_outputs.SetOutputs | None = None
-             ) -> dict[str, dict[str, float]]:
+             record: set_outputs.SetOutputs | None = None,
+             compose: str = inference.DEFAULT_COMPOSE) -> dict[str, Any]:
     """Metrics of the model and of the two baselines over every image of ``loader``.
 
     predict_fn: batch -> (B, H, W) prediction in the batch's depth units (e.g.
@@ -209,13 +222,14 @@ def evaluate(predict_fn: Callable[[Batch], Any], loader: Iterable[Any], *,
       metrics are in metres.
     progress: a progress bar with this description (``progress.bar``; None: no bar).
     methods: the ones of ``METHODS`` to score ("model" first; validation scores only it).
-    record: gets every batch's per-image metrics, masked-pixel counts, validity and ids (the
-      whole batch) and, when it draws pictures (``record.wants_samples``), this process's rows
-      as host numpy in metres: rgb, depth, depth_gt, mask, valid, model, inpainted_raw_depth
-      (``set_outputs.SetOutputs.add``).
-    Returns {method: {metric: value}} for ``methods`` and ``metrics.METRIC_NAMES`` (mse, rmse
-    in m^2, m; rel; mae in m; delta_1.05 / 1.10 / 1.25 in %). Raises ValueError when the loader
-    yields no valid image.
+    record: gets every batch's per-image metrics (masked and ``whole_frame_name``),
+      masked-pixel counts, validity and ids (the whole batch) and, when it draws pictures
+      (``record.wants_samples``), this process's rows as host numpy in metres: rgb, depth,
+      depth_gt, mask, valid, model, predict, inpainted_raw_depth (``set_outputs.SetOutputs.add``).
+    compose: the ``inference.compose_depth`` rule of the "predict" method.
+    Returns {method: {metric: value}, "whole_frame": {method: {metric: value}}} for
+    ``methods`` and ``metrics.METRIC_NAMES`` (mse, rmse in m^2, m; rel; mae in m; delta_1.05 /
+    1.10 / 1.25 in %). Raises ValueError when the loader yields no valid image.
     """
     if protocol not in metrics.PROTOCOLS:
         raise ValueError(f"protocol must be one of {metrics.PROTOCOLS}, got {protocol!r}")
@@ -223,7 +237,8 @@ def evaluate(predict_fn: Callable[[Batch], Any], loader: Iterable[Any], *,
     if "model" not in methods:
         raise ValueError(f"methods {methods}: 'model' is always scored")
     scale = np.float32(depth_norm)
-    accumulators = {m: metrics.MetricAccumulator() for m in methods}
+    names = [n for m in methods for n in (m, whole_frame_name(m))]
+    accumulators = {n: metrics.MetricAccumulator() for n in names}
     if progress is not None:
         loader = progress_bar(loader, desc=progress, unit="batch", leave=False)
     for item in loader:
@@ -242,7 +257,7 @@ def evaluate(predict_fn: Callable[[Batch], Any], loader: Iterable[Any], *,
                                   valid)
         else:  # not scored: any array of the batch's shape and placement
             inpainted = depth
-        fn = _per_image_fn(protocol, _mesh_of(pred, depth), methods)
+        fn = _per_image_fn(protocol, _mesh_of(pred, depth), methods, compose)
         per_method, masked_pixels, valid_all = fn(pred, depth, inpainted, batch["depth_gt"],
                                                   mask, valid, scale)
         keep = np.asarray(valid_all, bool)
@@ -257,6 +272,8 @@ def evaluate(predict_fn: Callable[[Batch], Any], loader: Iterable[Any], *,
                 samples[k] = samples[k] * scale
             samples["valid"] = local_rows(valid).astype(bool)
             samples["model"] = local_rows(pred) * scale
+            samples["predict"] = inference.compose_depth(samples["model"], samples["depth"],
+                                                         compose)
             samples["inpainted_raw_depth"] = local_rows(inpainted)
         if record is not None:
             rows = local_row_positions(depth)
@@ -266,6 +283,8 @@ def evaluate(predict_fn: Callable[[Batch], Any], loader: Iterable[Any], *,
                        _batch_ids(ids, rows, keep.shape[0]), samples, rows)
     if accumulators["model"].count == 0:
         raise ValueError("evaluate: the loader yielded no valid image")
-    return {m: accumulators[m].result() for m in methods}
+    out: dict[str, Any] = {m: accumulators[m].result() for m in methods}
+    out[WHOLE_FRAME] = {m: accumulators[whole_frame_name(m)].result() for m in methods}
+    return out
 
 

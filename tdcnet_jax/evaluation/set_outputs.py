@@ -35,6 +35,7 @@ import jax
 import numpy as np
 
 from tdcnet_jax.evaluation import per_image, report, visualize
+from tdcnet_jax.evaluation.metrics import whole_frame_name
 
 PICTURES_FOLDER = "pictures"
 ERROR_MAX = 0.10  # relative error at the error panel's top (the delta 1.10 threshold)
@@ -63,8 +64,9 @@ class SetOutputs:
     """
 
     def __init__(self, name: str, out_dir: str | os.PathLike | None, *, num_first: int = 4,
-                 num_worst: int = 4, methods: Sequence[str] = ("model", "raw_depth",
-                                                               "inpainted_raw_depth"),
+                 num_worst: int = 4,
+                 methods: Sequence[str] = ("model", "predict", "raw_depth",
+                                           "inpainted_raw_depth"),
                  picture_dir: str | os.PathLike | None = None,
                  depth_range: tuple[float, float] | None = None, error_max: float = ERROR_MAX):
         if out_dir is None and picture_dir is None and (num_first or num_worst):
@@ -78,7 +80,9 @@ class SetOutputs:
         self.methods = tuple(methods)
         self.depth_range = depth_range
         self.error_max = float(error_max)
-        self.table = per_image.PerImageTable(self.methods)
+        # every method masked, then every method over the whole frame (the CSV's columns)
+        self.table = per_image.PerImageTable(
+            self.methods + tuple(whole_frame_name(m) for m in self.methods))
         self.first: list[report.Picture] = []
         self._worst = per_image.WorstFrames(self.num_worst)
         self._writer = jax.process_index() == 0
@@ -92,9 +96,10 @@ class SetOutputs:
             valid: Any, ids: Sequence[Any] | None,
             samples: Mapping[str, np.ndarray] | None = None,
             local_rows: Sequence[int] | None = None) -> None:
-        """One batch. per_image_values: {method: {metric: (B,)}}; masked_pixels, valid: (B,);
-        ids: B sample ids or None; samples: rgb (b, H, W, 3), depth, depth_gt, model (b, H, W)
-        metres, mask (b, H, W) bool for this process's b rows (None: no pictures);
+        """One batch. per_image_values: {method: {metric: (B,)}} for the methods and their
+        ``whole_frame_name``s; masked_pixels, valid: (B,); ids: B sample ids or None; samples:
+        rgb (b, H, W, 3), depth, depth_gt, model and (when scored) predict (b, H, W) metres,
+        mask (b, H, W) bool for this process's b rows (None: no pictures);
         local_rows: their positions in the batch (default 0..b-1)."""
         valid = np.asarray(valid, bool).reshape(-1)
         keep = np.flatnonzero(valid)
@@ -115,8 +120,11 @@ class SetOutputs:
         rmse = self.table.column(self.methods[0], "rmse")
         for r, index in local:
             def arrays(r=r):
-                return {k: np.array(samples[k][r]) for k in ("rgb", "depth", "model",
-                                                             "depth_gt", "mask")}
+                out = {k: np.array(samples[k][r]) for k in ("rgb", "depth", "depth_gt", "mask")}
+                # the pictures show what predict writes, where it is scored
+                out["shown"] = np.array(samples["predict" if "predict" in samples
+                                                and "predict" in self.methods else "model"][r])
+                return out
             if index < self.num_first:
                 self.first.append(self._write("first", index, index, rmse[index], arrays()))
             self._worst.offer(float(rmse[index]), index, arrays)
@@ -129,9 +137,11 @@ class SetOutputs:
     def _write(self, kind: str, number: int, index: int, rmse: float,
                arrays: Mapping[str, np.ndarray]) -> report.Picture:
         picture = self._picture(kind, number, index, rmse)
-        figure = visualize.error_map_figure(arrays["rgb"], arrays["depth"], arrays["model"],
-                                            arrays["depth_gt"], arrays["mask"],
-                                            self.depth_range, self.error_max)
+        shows_predict = "predict" in self.methods
+        figure = visualize.error_map_figure(
+            arrays["rgb"], arrays["depth"], arrays["shown"], arrays["depth_gt"], arrays["mask"],
+            self.depth_range, self.error_max, whole_frame=shows_predict,
+            prediction_title="predict's output" if shows_predict else "prediction")
         self.picture_dir.mkdir(parents=True, exist_ok=True)
         visualize.write_png(picture.path, figure)
         return picture

@@ -178,9 +178,11 @@ def relative_error(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray,
 def error_map_figure(rgb: np.ndarray, depth: np.ndarray, pred: np.ndarray, gt: np.ndarray,
                      mask: np.ndarray, depth_range: tuple[float, float],
                      error_max: float = 0.10, titles: bool = True,
-                     colormap: str = "turbo") -> np.ndarray:
+                     colormap: str = "turbo", whole_frame: bool = False,
+                     prediction_title: str = "prediction") -> np.ndarray:
     """The paper's figure row for one sample: RGB | raw depth | prediction | ground truth |
-    relative error |d - d*| / d* on the mask.
+    relative error |d - d*| / d* on the mask (``whole_frame``: on every valid ground-truth
+    pixel, as the whole-frame metrics).
 
     rgb: (H, W, 3) float32 in [0, 1] or uint8; depth, pred, gt: (H, W) metres (0 = missing);
     mask: (H, W) bool, the transparent objects. The three depth panels share ``depth_range``
@@ -193,11 +195,11 @@ def error_map_figure(rgb: np.ndarray, depth: np.ndarray, pred: np.ndarray, gt: n
     if rgb.dtype != np.uint8:
         rgb = np.round(np.clip(np.asarray(rgb, np.float32), 0.0, 1.0) * 255).astype(np.uint8)
     lo, hi = depth_range
-    err, where = relative_error(pred, gt, mask)
+    err, where = relative_error(pred, gt, np.ones_like(mask, bool) if whole_frame else mask)
     panels = [
         ("RGB", rgb),
         ("raw depth", colorize_depth(depth, lo, hi, colormap)),
-        ("prediction", colorize_depth(pred, lo, hi, colormap)),
+        (prediction_title, colorize_depth(pred, lo, hi, colormap)),
         (f"ground truth ({lo:.2f}-{hi:.2f} m)", colorize_depth(gt, lo, hi, colormap)),
         (f"|d-d*|/d* (0-{100 * error_max:.0f}%)",
          colorize_values(err, where, 0.0, error_max, ERROR_COLORMAP, background=rgb)),

@@ -18,6 +18,7 @@ from tdcnet_jax.objective import geometry
 
 DEPTH_LOSSES = ("l2", "l1", "huber")
 COS_EPS = 1e-8  # PyTorch cosine_similarity's eps
+MIN_GT_DEPTH = 0.01  # metres: ground truth below it is invalid (loss_mask's rule)
 
 
 def masked_mean(values: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
@@ -77,6 +78,26 @@ def depth_loss(pred: jnp.ndarray, batch: Mapping[str, Any], kind: str = "l2",
     return masked_mean(depth_error(pred, gt, kind, huber_k), mask)
 
 
+def outside_mask(batch: Mapping[str, Any]) -> jnp.ndarray:
+    """The pixels the paper's loss leaves unconstrained: valid ground truth (>= 1 cm, as
+    ``loss_mask``'s rule) outside the transparent ``mask``. (B, H, W) bool."""
+    return (batch["depth_gt"] >= MIN_GT_DEPTH) & ~batch["mask"].astype(bool)
+
+
+def outside_depth_loss(pred: jnp.ndarray, batch: Mapping[str, Any], kind: str = "l2",
+                       huber_k: float = 0.1) -> jnp.ndarray:
+    """The depth loss over ``outside_mask(batch)`` (the rest of the frame), pooled like
+    ``depth_loss``. pred: (B, H, W) float32 metres. Returns a float32 scalar."""
+    gt = batch["depth_gt"]
+    if pred.shape != gt.shape:
+        raise ValueError(f"losses: pred must have the shape of batch['depth_gt'] (B, H, W) = "
+                         f"{gt.shape}, got {pred.shape}")
+    mask = outside_mask(batch)
+    if "valid" in batch:
+        mask = mask & batch["valid"].astype(bool)[:, None, None]
+    return masked_mean(depth_error(pred, gt, kind, huber_k), mask)
+
+
 def cosine_similarity(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
     """Cosine over the last axis: a.b / max(||a|| ||b||, 1e-8); 0 (with zero gradient) where
     either vector is zero."""
@@ -110,16 +131,25 @@ def smooth_loss(pred: jnp.ndarray, batch: Mapping[str, Any]) -> jnp.ndarray:
 
 def total_loss(pred: jnp.ndarray, batch: Mapping[str, Any], beta: jnp.ndarray | float,
                loss_config: Any) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
-    """L = L_depth + beta * L_smooth (docs/protocol.md 2c).
+    """L = L_depth + w * L_outside + beta * L_smooth (the paper's, docs/protocol.md 2c, at w = 0).
 
-    loss_config: ``config.loss`` (fields ``depth_loss``, ``huber_k``). beta: scalar, may be
-    traced. Returns (loss, parts) with parts ``loss``, ``depth_loss``, ``smooth_loss`` (the
-    unweighted smooth term the loss-ratio scheduler consumes).
+    loss_config: ``config.loss`` (fields ``depth_loss``, ``huber_k`` and ``outside_weight`` w,
+    0 when absent: the paper's loss). L_outside is the same depth loss over the valid pixels
+    outside the transparent mask (``outside_depth_loss``), which the paper leaves unconstrained.
+    beta: scalar, may be traced. Returns (loss, parts) with parts ``loss``, ``depth_loss``,
+    ``smooth_loss`` (the unweighted smooth term the loss-ratio scheduler consumes) and, when
+    w > 0, ``outside_depth_loss``.
     """
     d = depth_loss(pred, batch, loss_config.depth_loss, loss_config.huber_k)
     s = smooth_loss(pred, batch)
     loss = d + jnp.asarray(beta, jnp.float32) * s
-    return loss, {"loss": loss, "depth_loss": d, "smooth_loss": s}
+    parts = {"depth_loss": d, "smooth_loss": s}
+    outside_weight = float(loss_config.get("outside_weight", 0.0) or 0.0)
+    if outside_weight > 0:
+        o = outside_depth_loss(pred, batch, loss_config.depth_loss, loss_config.huber_k)
+        loss = loss + jnp.float32(outside_weight) * o
+        parts["outside_depth_loss"] = o
+    return loss, {"loss": loss, **parts}
 
 
 def loss_sums(pred: jnp.ndarray, batch: Mapping[str, Any],

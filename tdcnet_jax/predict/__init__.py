@@ -14,9 +14,12 @@ depth_norm; the jitted model of ``tdcnet_jax.inference`` (compiled once per batc
 frame is resized to one size, so frames of any sizes share a batch; ``warmup`` compiles ahead);
 the prediction times depth_norm, resized back to the input size, bilinearly by default
 (``upsampling="nearest"`` or ``"edge_aware"`` keep depth edges sharp: ``point_cloud`` uses
-nearest, so no "flying pixels" lie between an object and the surface behind it). Optionally
-the measured depth is kept where it is valid and outside a user mask (``keep_measured=True``,
-``mask`` True where the prediction must be used, e.g. the transparent objects).
+nearest, so no "flying pixels" lie between an object and the surface behind it). Last, the
+model's output and the measured depth are composed by ``compose`` (``inference.compose_depth``):
+``"agreeing"`` (the default) keeps the measured depth where it is valid and agrees with the
+model, ``"measured"`` (or ``keep_measured=True``) wherever it is valid, ``"model"`` returns the
+network's output alone (the official code's); ``mask``, True where the prediction must be used
+(e.g. the transparent objects), overrides the measurement in either of the first two.
 
 CPU deployment without JAX compute: ``DepthCompleter.from_checkpoint(path, backend="openvino")``
 runs a model exported by ``python -m tdcnet_jax.export`` (``path``: the .onnx file, or a folder
@@ -43,7 +46,7 @@ from tdcnet_jax.errors import UserError
 from tdcnet_jax.export import onnxruntime_runtime, openvino_runtime
 from tdcnet_jax.predict.frames import Frame, InputError, prepare_frame
 
-__all__ = ["DepthCompleter", "Frame", "InputError", "completer_options"]
+__all__ = ["DepthCompleter", "Frame", "InputError", "compose_rule", "completer_options"]
 
 
 def completer_options(checkpoint_config: Mapping[str, Any], where: str) -> dict:
@@ -64,10 +67,27 @@ def exported_file(path) -> pathlib.Path:
     return path / EXPORTED_NAME if path.is_dir() else path
 
 
+def compose_rule(compose: str | None, keep_measured: bool = False, mask: Any = None) -> str:
+    """The composition rule of ``compose`` (None: ``inference.DEFAULT_COMPOSE``) and the older
+    ``keep_measured=True`` (= "measured"); UserError for a conflict, an unknown rule or a mask
+    with "model" (which ignores the measurement)."""
+    if keep_measured:
+        if compose not in (None, "measured"):
+            raise UserError(f"keep_measured=True is compose='measured', not {compose!r}")
+        compose = "measured"
+    rule = inference.DEFAULT_COMPOSE if compose is None else compose
+    if rule not in inference.COMPOSE_RULES:
+        raise UserError(f"compose {rule!r}: expected one of {inference.COMPOSE_RULES}")
+    if mask is not None and rule == "model":
+        raise UserError("mask: compose='model' returns the prediction everywhere; the mask "
+                        "only marks where the measurement is overridden")
+    return rule
+
+
 class DepthCompleter:
     """A TDCNet with the resizing and range rules of the checkpoint it was trained with.
 
-    ``completer(rgb, depth, depth_scale=None, keep_measured=False, mask=None, batch_size=None,
+    ``completer(rgb, depth, depth_scale=None, compose="agreeing", mask=None, batch_size=None,
     color_order="rgb", upsampling="bilinear")``:
       rgb: (H, W, 3) uint8, or (B, H, W, 3), or a list of frames of any sizes.
       depth: (H, W) raw depth (see tdcnet_jax.predict.frames), or (B, H, W), or a list.
@@ -220,66 +240,63 @@ class DepthCompleter:
             outputs += list(pred[:len(chunk)])
         return outputs
 
-    def finish(self, frame: Frame, prediction: np.ndarray, keep_measured: bool = False,
+    def finish(self, frame: Frame, prediction: np.ndarray, compose: str | None = None,
                upsampling: str = "bilinear") -> np.ndarray:
         """A model-size prediction -> (H, W) float32 metres at the frame's resolution
-        (``upsampling``: "bilinear", "nearest" or "edge_aware", ``camera.upsample_depth``).
-
-        keep_measured: the measured depth replaces the prediction wherever it is valid (inside
-        the trained range) and outside the frame's mask. Without a mask that keeps every valid
-        pixel, including readings through transparent surfaces: give the objects' mask.
+        (``upsampling``: "bilinear", "nearest" or "edge_aware", ``camera.upsample_depth``),
+        composed with the frame's measured depth by ``compose`` (``inference.COMPOSE_RULES``,
+        None: ``inference.DEFAULT_COMPOSE``); the frame's mask marks where the prediction is
+        used whatever the measurement says.
         """
+        rule = compose_rule(compose)
         if upsampling not in camera.UPSAMPLING:
             raise UserError(f"upsampling {upsampling!r}: expected one of {camera.UPSAMPLING}")
-        out = camera.upsample_depth(prediction, frame.hw, upsampling)
-        if keep_measured:
-            keep = frame.depth > 0
-            if frame.mask is not None:
-                keep &= ~frame.mask
-            out = np.where(keep, frame.depth, out)
+        out = camera.upsample_depth(prediction, frame.hw, upsampling).astype(np.float32)
+        out = inference.compose_depth(out, frame.depth, rule, use_prediction=frame.mask)
         return np.maximum(out, 0).astype(np.float32)
 
     def complete(self, frames: Sequence[Frame], batch_size: int | None = None,
-                 keep_measured: bool = False, upsampling: str = "bilinear") -> list[np.ndarray]:
+                 compose: str | None = None, upsampling: str = "bilinear") -> list[np.ndarray]:
         """Completed depth, (H, W) float32 metres at each frame's resolution:
-        ``finish(frame, p, keep_measured, upsampling)`` of each of ``predict_frames``."""
+        ``finish(frame, p, compose, upsampling)`` of each of ``predict_frames``."""
+        rule = compose_rule(compose)
         if upsampling not in camera.UPSAMPLING:
             raise UserError(f"upsampling {upsampling!r}: expected one of {camera.UPSAMPLING}")
         frames = list(frames)
-        return [self.finish(f, p, keep_measured, upsampling)
+        return [self.finish(f, p, rule, upsampling)
                 for f, p in zip(frames, self.predict_frames(frames, batch_size))]
 
     def point_cloud(self, rgb: Any, depth: Any, k: Any, depth_scale: float | str | None = None,
                     *, color_order: str = "rgb", clip: tuple[float, float] | None = None,
-                    upsampling: str = "nearest", keep_measured: bool = False,
+                    upsampling: str = "nearest", compose: str | None = None,
+                    keep_measured: bool = False,
                     mask: Any = None) -> tuple[np.ndarray, np.ndarray]:
         """One frame's completed depth as a point cloud: ((N, 3) float32 metres, camera frame
         x right, y down, z forward; (N, 3) uint8 R, G, B). k: (3, 3) at the frame's resolution;
         clip: (min, max) metres kept. Nearest upsampling by default, so every point lies on a
         surface the model predicted (no points between an object and what is behind it)."""
+        rule = compose_rule(compose, keep_measured, mask)
         frame = self.prepare(rgb, depth, depth_scale, mask, color_order=color_order)
-        completed = self.complete([frame], keep_measured=keep_measured,
-                                  upsampling=upsampling)[0]
+        completed = self.complete([frame], compose=rule, upsampling=upsampling)[0]
         return camera.point_cloud(completed, frame.rgb, np.asarray(k, np.float64), clip)
 
     def __call__(self, rgb: Any, depth: Any, depth_scale: float | str | None = None, *,
-                 keep_measured: bool = False, mask: Any = None,
+                 compose: str | None = None, keep_measured: bool = False, mask: Any = None,
                  batch_size: int | None = None, color_order: str = "rgb",
                  upsampling: str = "bilinear"):
         """Completed depth in metres at the input resolution (see the class docstring).
 
-        mask: like depth (one (H, W) per frame), True where the prediction must be used; only
-        with keep_measured=True. NaN / inf depth is missing (as 0).
+        compose: ``inference.COMPOSE_RULES`` (None: "agreeing"); keep_measured=True is
+        compose="measured". mask: like depth (one (H, W) per frame), True where the prediction
+        must be used (not with compose="model"). NaN / inf depth is missing (as 0).
         """
-        if mask is not None and not keep_measured:
-            raise UserError("mask is only used with keep_measured=True (the prediction is "
-                             "returned everywhere otherwise)")
+        compose = compose_rule(compose, keep_measured, mask)
         listed = isinstance(rgb, (list, tuple))
         rgb_arr = None if listed else np.asarray(rgb)
         batched = listed or rgb_arr.ndim == 4
         if not batched:
             frame = self.prepare(rgb_arr, depth, depth_scale, mask, color_order=color_order)
-            return self.complete([frame], keep_measured=keep_measured, upsampling=upsampling)[0]
+            return self.complete([frame], compose=compose, upsampling=upsampling)[0]
         rgbs = list(rgb) if listed else list(rgb_arr)
         depths = list(depth) if isinstance(depth, (list, tuple)) else list(np.asarray(depth))
         masks = [None] * len(rgbs) if mask is None else (
@@ -291,5 +308,5 @@ class DepthCompleter:
         frames = [self.prepare(r, d, depth_scale, m, color_order=color_order,
                                names=(f"rgb[{i}]", f"depth[{i}]", f"mask[{i}]"))
                   for i, (r, d, m) in enumerate(zip(rgbs, depths, masks))]
-        out = self.complete(frames, batch_size, keep_measured, upsampling)
+        out = self.complete(frames, batch_size, compose, upsampling)
         return out if listed else np.stack(out)
