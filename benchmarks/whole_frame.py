@@ -10,6 +10,10 @@ the measured depth where it agrees with the model (``"agreeing"``, at each ``--a
 IN_FRONT,BEHIND``: m kept where p (1 - IN_FRONT) <= m <= p (1 + BEHIND)), and the raw-depth and
 inpainting baselines. Each row: masked and whole-frame RMSE and MAE (metres).
 
+With ``--frames``, also what ``predict`` writes: ``DepthCompleter`` (each rule) on the stored
+frames of the built-in synthetic test split at their own resolution (240 x 320), RMSE per frame
+over the transparent pixels and over every valid pixel, then the mean over the frames.
+
 The last line is the JSON line of ``tdcnet_jax.runtime.benchmarking.emit`` (benchmark
 ``whole_frame``): every row, by checkpoint and test set.
 """
@@ -64,6 +68,34 @@ def score_checkpoint(ckpt: str, splits: str | None,
     return out
 
 
+def score_frames(ckpt: str, data_dir: str) -> dict:
+    """{rule: {"masked_rmse", "whole_frame_rmse"}} of DepthCompleter's output on the stored
+    synthetic test frames (and of the raw depth)."""
+    import numpy as np  # noqa: PLC0415
+    import tensorflow_datasets as tfds  # noqa: PLC0415
+
+    from tdcnet_jax.predict import DepthCompleter  # noqa: PLC0415
+
+    completer = DepthCompleter.from_checkpoint(ckpt)
+    source = tfds.data_source("synthetic_transparent/resized", split="test", data_dir=data_dir)
+    rows: dict = {}
+    for i in range(len(source)):
+        example = source[i]
+        scale = float(example["depth_scale"])
+        raw = example["depth"][..., 0]
+        gt = example["depth_gt"][..., 0].astype(np.float32) * scale
+        valid, mask = gt >= 0.01, example["mask"][..., 0] > 0
+        outputs = {rule: completer(example["rgb"], raw, depth_scale=scale, compose=rule)
+                   for rule in inference.COMPOSE_RULES}
+        outputs["raw_depth"] = raw.astype(np.float32) * scale
+        for name, out in outputs.items():
+            for region, where in (("masked_rmse", valid & mask), ("whole_frame_rmse", valid)):
+                err = (out - gt)[where]
+                rows.setdefault(name, {}).setdefault(region, []).append(
+                    float(np.sqrt(np.mean(err ** 2))) if err.size else 0.0)
+    return {name: {k: float(np.mean(v)) for k, v in d.items()} for name, d in rows.items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--ckpt", action="append", required=True,
@@ -73,6 +105,9 @@ def main() -> None:
                         help="IN_FRONT,BEHIND relative bounds of 'agreeing' (repeat; default "
                              "the library's, and 0.05,0.05 and 0.10,0.10)")
     parser.add_argument("--batch_size", type=int, default=16)
+    parser.add_argument("--frames", default=None, metavar="DATA_DIR",
+                        help="also score DepthCompleter on the synthetic test frames stored "
+                             "under this TFDS data_dir, at their resolution")
     args = parser.parse_args()
     agreements = [tuple(float(v) for v in a.split(",")) for a in args.agreement or []] or [
         (inference.AGREEMENT_IN_FRONT, inference.AGREEMENT_BEHIND), (0.05, 0.05), (0.10, 0.10)]
@@ -85,6 +120,12 @@ def main() -> None:
             for name, r in rows.items():
                 print(f"{name:24}{r['masked_rmse']:12.4f}{r['masked_mae']:8.4f}"
                       f"{r['whole_frame_rmse']:12.4f}{r['whole_frame_mae']:8.4f}")
+        if args.frames:
+            frames = score_frames(ckpt, args.frames)
+            figures[ckpt]["predict_frames"] = frames
+            print(f"{ckpt}  DepthCompleter on the stored test frames")
+            for name, r in frames.items():
+                print(f"{name:24}{r['masked_rmse']:12.4f}{'':8}{r['whole_frame_rmse']:12.4f}")
     benchmarking.emit("whole_frame", figures)
 
 

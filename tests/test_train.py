@@ -93,9 +93,10 @@ def test_uninterrupted_run_writes_results_and_logs(uninterrupted):
     results = json.loads((uninterrupted / "results.json").read_text())
     assert list(results["results"]) == ["synthetic_transparent:test"]
     split = results["results"]["synthetic_transparent:test"]
-    for method in ("model", "raw_depth", "inpainted_raw_depth"):
-        assert set(split[method]) == {"mse", "rmse", "rel", "mae", "delta_1.05", "delta_1.10",
-                                      "delta_1.25"}
+    names = {"mse", "rmse", "rel", "mae", "delta_1.05", "delta_1.10", "delta_1.25"}
+    methods = ("model", "predict", "raw_depth", "inpainted_raw_depth")
+    for method in methods:  # the paper's masked metrics, and over the whole frame
+        assert set(split[method]) == names and set(split["whole_frame"][method]) == names
     meta = results["meta"]
     assert meta["selected_by"].startswith("validation slice of synthetic_transparent:train")
     best = meta["step"]
@@ -106,6 +107,10 @@ def test_uninterrupted_run_writes_results_and_logs(uninterrupted):
               if "epoch/epoch" in l]
     assert [e["epoch/epoch"] for e in epochs] == [0, 1, 2, 3, 4]
     assert all("epoch/val_rmse" in e for e in epochs)
+    # configs/synthetic.py trains the rest of the frame too (loss.outside_weight = 1)
+    steps_logged = [json.loads(l) for l in (uninterrupted / "metrics.jsonl").read_text()
+                    .splitlines() if "train/loss" in l]
+    assert steps_logged and all(e["train/outside_depth_loss"] > 0 for e in steps_logged)
     # The best checkpoint is the one with the lowest validation RMSE.
     by_step = {e["step"]: e["epoch/val_rmse"] for e in epochs}
     assert by_step[best] == min(by_step.values())
