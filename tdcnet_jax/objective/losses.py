@@ -33,14 +33,16 @@ def masked_mean(values: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
     return jnp.where(count > 0, total / jnp.maximum(count, 1.0), 0.0)
 
 
-def _pred_and_mask(pred: jnp.ndarray, batch: Mapping[str, Any], mask_key: str):
+def _pred_and_mask(pred: jnp.ndarray, batch: Mapping[str, Any], mask_key: str,
+                   mask: jnp.ndarray | None = None):
+    """(ground truth, selected pixels): ``batch[mask_key]`` (or ``mask``) without padding."""
     gt = batch["depth_gt"]
     if pred.shape != gt.shape:
         raise ValueError(
             f"losses: pred must have the shape of batch['depth_gt'] (B, H, W) = {gt.shape}, "
             f"got {pred.shape}"
         )
-    mask = batch[mask_key]
+    mask = batch[mask_key] if mask is None else mask
     if mask.shape != gt.shape:
         raise ValueError(f"losses: batch[{mask_key!r}] must be {gt.shape}, got {mask.shape}")
     mask = mask.astype(bool)
@@ -88,13 +90,7 @@ def outside_depth_loss(pred: jnp.ndarray, batch: Mapping[str, Any], kind: str = 
                        huber_k: float = 0.1) -> jnp.ndarray:
     """The depth loss over ``outside_mask(batch)`` (the rest of the frame), pooled like
     ``depth_loss``. pred: (B, H, W) float32 metres. Returns a float32 scalar."""
-    gt = batch["depth_gt"]
-    if pred.shape != gt.shape:
-        raise ValueError(f"losses: pred must have the shape of batch['depth_gt'] (B, H, W) = "
-                         f"{gt.shape}, got {pred.shape}")
-    mask = outside_mask(batch)
-    if "valid" in batch:
-        mask = mask & batch["valid"].astype(bool)[:, None, None]
+    gt, mask = _pred_and_mask(pred, batch, "outside", outside_mask(batch))
     return masked_mean(depth_error(pred, gt, kind, huber_k), mask)
 
 
