@@ -432,7 +432,10 @@ def _status(argv) -> int:
     (["--precision", "f32"], ["--precision f32 is OpenVINO's", "--backend openvino"]),
     (["--backend", "openvino", "--step", "1"], ["--step", "one set of weights"]),
     (["--backend", "openvino", "--step", "1", "--bag", "in.bag"], ["--step", "one set of weights"]),
-], ids=["bf16_jax", "f32_jax", "step_openvino", "step_openvino_bag"])
+    (["--keep_measured", "--compose", "model"], ["--keep_measured is --compose measured"]),
+    (["--compose", "model", "--mask", "mask.png"], ["--mask marks where", "--compose model"]),
+], ids=["bf16_jax", "f32_jax", "step_openvino", "step_openvino_bag", "keep_measured_model",
+        "mask_model"])
 def test_cli_refuses_backend_flags_that_do_not_go_together(ckpt, frame, tmp_path, capsys, flags,
                                                             words):
     write_rgb(tmp_path / "rgb.png", frame["rgb"])
