@@ -14,7 +14,9 @@ wants. The init_from weights are validated and saved as step 0: the kept checkpo
 on the validation slice, step 0 included (results.json's ``meta.selection`` says which step won
 and the gain over step 0). Another starting point: ``--config.init_from=runs/transcg`` (a
 workdir: its best step) or ``runs/transcg/checkpoints/4000``; a variant model:
-``--config.init_from_strict=False``.
+``--config.init_from_strict=False``. The depth loss covers the whole frame
+(``loss.outside_weight = 1``, docs/whole_frame.md), so that what predict writes is right outside
+the objects too; ``--config.loss.outside_weight=0`` is the paper's masked loss.
 """
 
 from tdcnet_jax.configs import default
