@@ -78,6 +78,7 @@ class SetOutputs:
         self.picture_dir = None if pictures is None else pathlib.Path(pictures) / file_stem(name)
         self.num_first, self.num_worst = max(0, int(num_first)), max(0, int(num_worst))
         self.methods = tuple(methods)
+        self.shows_predict = "predict" in self.methods  # pictures of what predict writes
         self.depth_range = depth_range
         self.error_max = float(error_max)
         # every method masked, then every method over the whole frame (the CSV's columns)
@@ -121,9 +122,7 @@ class SetOutputs:
         for r, index in local:
             def arrays(r=r):
                 out = {k: np.array(samples[k][r]) for k in ("rgb", "depth", "depth_gt", "mask")}
-                # the pictures show what predict writes, where it is scored
-                out["shown"] = np.array(samples["predict" if "predict" in samples
-                                                and "predict" in self.methods else "model"][r])
+                out["shown"] = np.array(samples["predict" if self.shows_predict else "model"][r])
                 return out
             if index < self.num_first:
                 self.first.append(self._write("first", index, index, rmse[index], arrays()))
@@ -137,11 +136,10 @@ class SetOutputs:
     def _write(self, kind: str, number: int, index: int, rmse: float,
                arrays: Mapping[str, np.ndarray]) -> report.Picture:
         picture = self._picture(kind, number, index, rmse)
-        shows_predict = "predict" in self.methods
         figure = visualize.error_map_figure(
             arrays["rgb"], arrays["depth"], arrays["shown"], arrays["depth_gt"], arrays["mask"],
-            self.depth_range, self.error_max, whole_frame=shows_predict,
-            prediction_title="predict's output" if shows_predict else "prediction")
+            self.depth_range, self.error_max, whole_frame=self.shows_predict,
+            prediction_title="predict's output" if self.shows_predict else "prediction")
         self.picture_dir.mkdir(parents=True, exist_ok=True)
         visualize.write_png(picture.path, figure)
         return picture
