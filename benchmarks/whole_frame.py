@@ -85,7 +85,9 @@ def score_frames(ckpt: str, data_dir: str) -> dict:
         raw = example["depth"][..., 0]
         gt = example["depth_gt"][..., 0].astype(np.float32) * scale
         valid, mask = gt >= 0.01, example["mask"][..., 0] > 0
-        outputs = {rule: completer(example["rgb"], raw, depth_scale=scale, compose=rule)
+        frame = completer.prepare(example["rgb"], raw, scale)
+        prediction = completer.predict_frames([frame])[0]  # one model call, every rule
+        outputs = {rule: completer.finish(frame, prediction, rule)
                    for rule in inference.COMPOSE_RULES}
         outputs["raw_depth"] = raw.astype(np.float32) * scale
         for name, out in outputs.items():
