@@ -1,15 +1,21 @@
-"""Throughput of ``python -m tdcnet_jax.predict --bag``: frames per second through a ROS bag.
+"""Throughput of ``python -m tdcnet_jax.predict --bag`` and of predict on folders: frames per
+second through a ROS bag and through a folder of PNG frames, one at a time and pipelined.
 
     python benchmarks/bag_throughput.py [--frames 24] [--hw 480,640] [--model official|narrow]
-        [--ros 2] [--batch_size 1]
+        [--ros 2] [--batch_size 1] [--pipeline_depths 0 2]
 
 Writes a ROS bag (``--ros 2``: a ROS 2 folder, ``1``: a ROS 1 .bag) of rendered synthetic
 frames at ``--hw`` (bgr8 colour, 16UC1 depth aligned to it, camera info, 30 Hz), then completes
 it with ``tdcnet_jax.predict.ros_bags.complete_bag`` and a ``DepthCompleter`` (random weights of the
 ``--model`` architecture at its 240 x 320 / 96 x 128 input; throughput does not depend on the
 weights' values), after a warm-up call so that compilation is not timed. Prints frames/s of the
-whole bag pass and of the model calls alone on the same frames (the difference is bag reading,
-decoding, resizing and writing), with the load average; the last line is the JSON line of
+whole bag pass at each ``--pipeline_depths`` (``complete_bag``'s ``pipeline_depth``: 0 reads,
+completes and writes one batch after the other, 2 is what predict uses) and of the model calls
+alone on the same frames (the difference is bag reading, decoding, resizing and writing), with
+the load average. The folder rows run the predict command itself (``tdcnet_jax.commands.predict
+.main``, its ``PIPELINE_DEPTH`` set to each depth) on the frames written as 8-bit colour and
+16-bit millimetre PNGs: the frames per second of one more frame, (N - 1) / (time of N frames -
+time of 1 frame), so that loading and compiling are not counted. The last line is the JSON line of
 ``tdcnet_jax.runtime.benchmarking.emit`` (benchmark ``bag_throughput``) with these figures.
 """
 
@@ -91,6 +97,7 @@ def main() -> None:
     parser.add_argument("--model", default="official", choices=sorted(MODELS))
     parser.add_argument("--ros", type=int, default=2, choices=[1, 2])
     parser.add_argument("--batch_size", type=int, default=1)
+    parser.add_argument("--pipeline_depths", type=int, nargs="+", default=[0, 2])
     args = parser.parse_args()
     host_memory.retain_freed_memory()
     hw = tuple(int(v) for v in args.hw.split(","))
@@ -122,19 +129,70 @@ def main() -> None:
             chunk = metres[i:i + args.batch_size]
             complete([m[0] for m in chunk], [m[1] for m in chunk])
         model_s = time.perf_counter() - start
-        dst = tmp / ("out.bag" if args.ros == 1 else "out")
-        summary = ros_bags.complete_bag(complete, src, dst, batch_size=args.batch_size,
-                                        log=lambda s: None)
+        model_fps = len(metres) / model_s
+        bag_fps, folder_fps = {}, {}
+        for depth in args.pipeline_depths:
+            dst = tmp / (f"out{depth}.bag" if args.ros == 1 else f"out{depth}")
+            summary = ros_bags.complete_bag(complete, src, dst, batch_size=args.batch_size,
+                                            log=lambda s: None, pipeline_depth=depth)
+            bag_fps[depth] = summary.frames_per_second
+        folder = write_folder(tmp / "frames", frames)
+        for depth in args.pipeline_depths:
+            folder_fps[depth] = folder_throughput(ckpt, folder, tmp / f"folder_out{depth}",
+                                                  depth, args.batch_size)
     print(f"load average {os.getloadavg()}; {args.model} model at {image_size[1]}x"
           f"{image_size[0]}, frames {hw[1]}x{hw[0]}, ROS {args.ros}, batch {args.batch_size}")
-    print(f"bag: {summary.pairs} frames in {summary.seconds:.2f} s = "
-          f"{summary.frames_per_second:.2f} frames/s (read, decode, complete, write)")
-    print(f"model calls alone: {len(metres) / model_s:.2f} frames/s")
+    print(f"model calls alone: {model_fps:.2f} frames/s")
+    for depth in args.pipeline_depths:
+        print(f"pipeline_depth {depth}: bag {bag_fps[depth]:.2f} frames/s "
+              f"({100 * bag_fps[depth] / model_fps:.0f} % of the model calls), folder "
+              f"{folder_fps[depth]:.2f} frames/s ({100 * folder_fps[depth] / model_fps:.0f} %)")
     benchmarking.emit("bag_throughput", {
         "model": args.model, "model_size": list(image_size), "frame_size": list(hw),
-        "ros": args.ros, "batch_size": args.batch_size, "frames": summary.pairs,
-        "bag_s": summary.seconds, "bag_frames_per_s": summary.frames_per_second,
-        "model_frames_per_s": len(metres) / model_s})
+        "ros": args.ros, "batch_size": args.batch_size, "frames": len(frames),
+        "bag_frames_per_s": bag_fps, "folder_frames_per_s": folder_fps,
+        "model_frames_per_s": model_fps})
+
+
+def write_folder(root: pathlib.Path, frames) -> pathlib.Path:
+    """The frames as a camera recorder writes them: rgb/NNN.png (8-bit), depth/NNN.png (mm)."""
+    import cv2  # noqa: PLC0415
+
+    for sub in ("rgb", "depth"):
+        (root / sub).mkdir(parents=True)
+    for i, (rgb, depth) in enumerate(frames):
+        cv2.imwrite(str(root / "rgb" / f"{i:03d}.png"), np.ascontiguousarray(rgb[..., ::-1]))
+        cv2.imwrite(str(root / "depth" / f"{i:03d}.png"), depth)
+    return root
+
+
+def folder_throughput(ckpt, folder: pathlib.Path, out: pathlib.Path, depth: int,
+                      batch_size: int) -> float:
+    """Frames per second of one more frame through the predict command at ``depth``."""
+    import contextlib  # noqa: PLC0415
+    import io  # noqa: PLC0415
+    import shutil  # noqa: PLC0415
+
+    from tdcnet_jax.commands import predict as predict_command  # noqa: PLC0415
+
+    one = folder.with_name(folder.name + "_one")
+    for sub in ("rgb", "depth"):
+        (one / sub).mkdir(parents=True, exist_ok=True)
+        shutil.copy(folder / sub / "000.png", one / sub / "000.png")
+    predict_command.PIPELINE_DEPTH = depth
+    seconds = {}
+    for name, src in (("one", one), ("all", folder)):
+        dst = out / name
+        argv = ["--ckpt", str(ckpt), "--rgb", str(src / "rgb"), "--depth", str(src / "depth"),
+                "--out", str(dst), "--depth_scale", "0.001", "--batch_size", str(batch_size),
+                "--compile_cache", str(out.parent / "jax_cache")]
+        start = time.perf_counter()
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            status = predict_command.main(argv)
+        seconds[name] = time.perf_counter() - start
+        assert status == 0, f"predict {argv} ended with status {status}"
+    n = len(list((folder / "rgb").iterdir()))
+    return (n - 1) / (seconds["all"] - seconds["one"])
 
 
 if __name__ == "__main__":

@@ -1,23 +1,32 @@
-"""CPU inference for deployment: our model through JAX and through the OpenVINO path (fp32 and
-bf16) against the official PyTorch model (fp32, and bf16 autocast + channels_last), same machine.
+"""CPU inference for deployment: our model through JAX, OpenVINO (f32, bf16, INT8) and ONNX
+Runtime against the official PyTorch model (fp32, bf16 autocast + channels_last) and the official
+model converted by OpenVINO (``ov.convert_model``, f32 and bf16: a user's best alternative), same
+machine, same run; and, with ``--ckpt``, the accuracy of every path of ours on a test split.
 
     python benchmarks/cpu_deployment.py [--batch_sizes 1 8] [--official_repo PATH] [--onednn]
+        [--calibration synthetic_transparent:train --data_dir DIR] [--ckpt runs/synthetic]
 
-All run the same weights (the official model's random init, converted) at 240x320
+Speed: all run the same weights (the official model's random init, converted) at 240x320
 (``--height``, ``--width``). Rows:
 - ``jax fp32``: the jitted eval forward (``tdcnet_jax.runtime.compiler_options``); with ``--onednn``
   also with XLA's oneDNN convolution fusion (``compiler_options.ONEDNN_CONV_OPTION``).
-- ``openvino fp32`` / ``openvino bf16``: the exported graph (``tdcnet_jax.export``) run by
-  ``tdcnet_jax.export.openvino_runtime``, forward only, and ``end-to-end``: camera frames in (uint8
-  RGB and uint16 depth at 480x640), the preprocessing of ``DepthCompleter`` (range cut, resizes,
-  scaling), the forward, and the resize back to 480x640 out.
+- ``openvino fp32`` / ``bf16`` / ``int8``: the exported graph (``tdcnet_jax.export``), INT8 as
+  ``export --int8`` quantizes it (``tdcnet_jax.export.quantize``, calibrated on
+  ``--calibration_frames`` frames of ``--calibration`` at this size), run by
+  ``tdcnet_jax.export.openvino_runtime``, forward only, and ``end-to-end``: camera frames in
+  (uint8 RGB and uint16 depth at 480x640), the preprocessing of ``DepthCompleter`` (range cut,
+  resizes, scaling), the forward, and the resize back to 480x640 out.
+- ``onnxruntime fp32``: the same exported graph under ONNX Runtime's CPU provider.
 - ``torch fp32`` / ``torch bf16-autocast+channels_last``: the official model's forward on
   prepared tensors (eval, no_grad, all CPU threads).
+- ``official openvino fp32`` / ``bf16``: the official torch module converted by OpenVINO, forward.
 
-Prints the median ms per batch after warm-up and each row's ratio to the official bf16 row; the
-last line is the JSON line of ``tdcnet_jax.runtime.benchmarking.emit`` (benchmark
-``cpu_deployment``) with the summary. OpenVINO's error against the JAX output is printed as a
-check.
+Prints the median ms per batch after warm-up and each row's ratio to the fastest official row of
+its batch size. Accuracy (``--ckpt``, a trained checkpoint or workdir): each path of ours on the
+checkpoint's test sets at its own image size (INT8 calibrated on ``--calibration_frames`` frames
+of its ``data.train``), masked and whole-frame RMSE (official protocol) and the ratio to JAX
+fp32's. The last line is the JSON line of ``tdcnet_jax.runtime.benchmarking.emit`` (benchmark
+``cpu_deployment``) with the summary.
 """
 
 from __future__ import annotations
@@ -66,6 +75,81 @@ def end_to_end(runner, rgb_u8, depth_u16, hw, depth_scale=0.001, depth_range=(0.
     return [np.maximum(cv2.resize(p, (w, h), interpolation=cv2.INTER_LINEAR), 0) for p in pred]
 
 
+def official_openvino(official, hw, core):
+    """The official torch module converted by OpenVINO (its NCHW rgb input), per batch size."""
+    import openvino as ov
+    import torch
+
+    example = (torch.zeros(1, 3, *hw), torch.zeros(1, *hw))
+    converted = ov.convert_model(official, example_input=example)
+    cache: dict = {}
+
+    def runner(precision):
+        def run(rgb, depth):
+            key = (precision, rgb.shape[0])
+            if key not in cache:
+                m = converted.clone()
+                m.reshape({m.inputs[0]: [rgb.shape[0], 3, *hw], m.inputs[1]: [rgb.shape[0], *hw]})
+                cache[key] = core.compile_model(m, "CPU", {"INFERENCE_PRECISION_HINT": precision}
+                                                ).create_infer_request()
+            return cache[key].infer([np.ascontiguousarray(rgb.transpose(0, 3, 1, 2)), depth])
+        return run
+
+    return runner
+
+
+def accuracy(ckpt: str, frames: int) -> dict:
+    """{set: {path: {"masked_rmse", "whole_frame_rmse"}}} of each path of ours on ``ckpt``'s test
+    sets, at its image size (INT8 calibrated on ``frames`` frames of its data.train)."""
+    from tdcnet_jax import checkpoints, inference
+    from tdcnet_jax.data import sources
+    from tdcnet_jax.evaluation import evaluator, scoring
+    from tdcnet_jax.export import onnx_file, quantize
+    from tdcnet_jax.export.onnxruntime_runtime import OnnxRuntimeModel
+    from tdcnet_jax.export.openvino_runtime import OpenVINOModel
+
+    checkpoint = checkpoints.resolve(ckpt)
+    model, variables, config = checkpoints.load(checkpoint)
+    data = checkpoints.eval_data_config(config.get("data"), config, str(checkpoint))
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix="tdcnet_acc_"))
+    f32 = onnx_file.export_checkpoint(checkpoint, tmp / "model.onnx")
+    train = sources.parse_specs(str(data.train))[0]
+    calibration = quantize.calibration_inputs(f"{train.name}:{train.split}",
+                                              tuple(data.image_size), float(data.depth_norm),
+                                              data, frames)
+    settings = quantize.quantize_int8(f32, tmp / "model_int8.xml", calibration, max_error=1.0)
+    print(f"int8 of {checkpoint}: calibrated on {len(calibration)} frames of "
+          f"{calibration.source}, error {100 * settings['int8_error']:.2f} % of the mean depth",
+          flush=True)
+    forward = inference.make_forward_fn(model)
+    runners = {"openvino fp32": OpenVINOModel(f32, "f32"),
+               "openvino bf16": OpenVINOModel(f32, "bf16"),
+               "openvino int8": OpenVINOModel(tmp / "model_int8.xml", "int8"),
+               "onnxruntime fp32": OnnxRuntimeModel(f32, "f32", ["CPUExecutionProvider"])}
+    paths = {"jax fp32": lambda b: forward(variables, b["rgb"], b["depth"])}
+    for name, runner in runners.items():
+        paths[name] = lambda b, r=runner: r(np.asarray(b["rgb"]), np.asarray(b["depth"])) * \
+            np.float32(data.depth_norm)
+    out = {}
+    specs = sources.parse_eval_specs(data.get("eval") or "")
+    for spec, loader in evaluator.make_test_loaders(data, specs, 8).items():
+        rows = {}
+        for name, fn in paths.items():
+            scores = scoring.evaluate(fn, loader, protocol=config.get("eval_protocol", "official"),
+                                      depth_norm=float(data.depth_norm), methods=("model",))
+            rows[name] = {"masked_rmse": scores["model"]["rmse"],
+                          "whole_frame_rmse": scores["whole_frame"]["model"]["rmse"]}
+        base = rows["jax fp32"]
+        print(f"\naccuracy on {spec} ({checkpoint}, {'x'.join(map(str, data.image_size))}): "
+              f"RMSE m, ratio to jax fp32")
+        for name, r in rows.items():
+            m, w = r["masked_rmse"], r["whole_frame_rmse"]
+            print(f"{name:20s} masked {m:.4f} ({m / base['masked_rmse']:.3f})  whole frame "
+                  f"{w:.4f} ({w / base['whole_frame_rmse']:.3f})")
+        out[spec] = rows
+    return out
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--batch_sizes", type=int, nargs="+", default=[1, 8])
@@ -77,15 +161,24 @@ def main():
     p.add_argument("--onednn", action="store_true",
                    help="also time the JAX forward with XLA's oneDNN convolution fusion")
     p.add_argument("--skip_jax", action="store_true")
+    p.add_argument("--calibration", default="synthetic_transparent:train",
+                   help="the INT8 rows' calibration frames (export --calibration's forms)")
+    p.add_argument("--calibration_frames", type=int, default=32)
+    p.add_argument("--data_dir", default=None,
+                   help="where --calibration is prepared (default: configs/synthetic.py's)")
+    p.add_argument("--ckpt", default=None, help="a trained checkpoint: also the accuracy table")
     args = p.parse_args()
     hw = (args.height, args.width)
 
     import jax
     import onnx
+    import openvino as ov
     import torch
 
+    from tdcnet_jax.configs import synthetic
     from tdcnet_jax.checkpoints.convert import from_torch_state_dict
-    from tdcnet_jax.export import tdcnet_to_onnx
+    from tdcnet_jax.export import quantize, tdcnet_to_onnx
+    from tdcnet_jax.export.onnxruntime_runtime import OnnxRuntimeModel
     from tdcnet_jax.export.openvino_runtime import OpenVINOModel
     from tdcnet_jax.models import TDCNet
     from tdcnet_jax.runtime import compiler_options
@@ -98,9 +191,21 @@ def main():
     model = TDCNet()
     path = pathlib.Path(tempfile.mkdtemp(prefix="tdcnet_ov_")) / "tdcnet.onnx"
     onnx.save(tdcnet_to_onnx(model, variables, hw), path)
+    data = synthetic.get_config().data
+    if args.data_dir:
+        data.data_dir = args.data_dir
+    calibration = quantize.calibration_inputs(args.calibration, hw, 1.0, data,
+                                              args.calibration_frames)
+    settings = quantize.quantize_int8(path, path.with_name("tdcnet_int8.xml"), calibration,
+                                      max_error=1.0)
+    print(f"int8: {len(calibration)} calibration frames of {calibration.source}, error "
+          f"{100 * settings['int8_error']:.2f} % of the mean depth", flush=True)
     runners = {prec: OpenVINOModel(path, prec) for prec in ("f32", "bf16")}
+    runners["int8"] = OpenVINOModel(path.with_name("tdcnet_int8.xml"), "int8")
+    ort_model = OnnxRuntimeModel(path, "f32", ["CPUExecutionProvider"])
+    official_ov = official_openvino(official, hw, ov.Core())
     print(f"{threads} CPUs, jax {jax.__version__}, torch {torch.__version__}, OpenVINO "
-          f"execution precisions: " + ", ".join(
+          f"{ov.__version__} execution precisions: " + ", ".join(
               f"{k}->{r.execution_precision}" for k, r in runners.items()), flush=True)
 
     jax_options = {"jax fp32": compiler_options.for_platform()}
@@ -111,6 +216,8 @@ def main():
         jax_options = {}
     official_cl = copy.deepcopy(official).to(memory_format=torch.channels_last)
     rows: dict[str, dict[int, float]] = {}
+    official_rows = ("torch fp32", "torch bf16-autocast+channels_last",
+                     "official openvino fp32", "official openvino bf16")
 
     def one_batch(batch: int) -> None:
         example = example_batch(batch, *hw)
@@ -135,6 +242,8 @@ def main():
                 lambda r=runner: r(rgb, depth), args.warmup, args.iters)
             rows.setdefault(f"openvino {prec} end-to-end", {})[batch] = median_ms(
                 lambda r=runner: end_to_end(r, *frames, hw=hw), args.warmup, args.iters)
+        rows.setdefault("onnxruntime fp32 forward", {})[batch] = median_ms(
+            lambda: ort_model(rgb, depth), args.warmup, args.iters)
         rgb_t = torch.from_numpy(rgb).permute(0, 3, 1, 2).contiguous()
         depth_t = torch.from_numpy(depth)
         rgb_cl = rgb_t.contiguous(memory_format=torch.channels_last)
@@ -151,6 +260,10 @@ def main():
                                                              args.iters)
         rows.setdefault("torch bf16-autocast+channels_last", {})[batch] = median_ms(
             torch_bf16, args.warmup, args.iters)
+        for prec, name in (("f32", "official openvino fp32"), ("bf16", "official openvino bf16")):
+            run = official_ov(prec)
+            rows.setdefault(name, {})[batch] = median_ms(lambda r=run: r(rgb, depth),
+                                                         args.warmup, args.iters)
         for name, by_batch in rows.items():
             if batch in by_batch:
                 print(f"batch {batch}  {name:36s} {by_batch[batch]:9.1f} ms", flush=True)
@@ -158,14 +271,22 @@ def main():
     for batch in args.batch_sizes:
         one_batch(batch)
 
-    base = rows["torch bf16-autocast+channels_last"]
-    print("\nms per batch (ratio official-bf16 / row: > 1 is faster than it)")
+    best = {b: min(rows[name][b] for name in official_rows) for b in args.batch_sizes}
+    best_name = {b: min(official_rows, key=lambda n: rows[n][b]) for b in args.batch_sizes}
+    print("\nms per batch (ratio: the fastest official row of the batch size / row, > 1 is "
+          "faster; fastest official: " + ", ".join(f"b{b} {n}" for b, n in best_name.items())
+          + ")")
     for name, by_batch in rows.items():
-        cells = "  ".join(f"b{b}: {ms:8.1f} ms ({base[b] / ms:4.2f}x)" for b, ms in
+        cells = "  ".join(f"b{b}: {ms:8.1f} ms ({best[b] / ms:4.2f}x)" for b, ms in
                           by_batch.items())
         print(f"{name:36s} {cells}")
-    benchmarking.emit("cpu_deployment", {"size": list(hw), "camera": list(CAMERA_HW),
-                                         "threads": threads, "ms_per_batch": rows})
+    summary = {"size": list(hw), "camera": list(CAMERA_HW), "threads": threads,
+               "ms_per_batch": rows, "fastest_official": best_name,
+               "int8_calibration": {"source": calibration.source, "frames": len(calibration),
+                                    "error": settings["int8_error"]}}
+    if args.ckpt:
+        summary["accuracy"] = accuracy(args.ckpt, 100)
+    benchmarking.emit("cpu_deployment", summary)
 
 
 if __name__ == "__main__":

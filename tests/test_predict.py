@@ -428,14 +428,15 @@ def _status(argv) -> int:
 
 
 @pytest.mark.parametrize("flags, words", [
-    (["--precision", "bf16"], ["--precision bf16 is OpenVINO's", "--backend openvino"]),
-    (["--precision", "f32"], ["--precision f32 is OpenVINO's", "--backend openvino"]),
+    (["--precision", "bf16"], ["--precision bf16 is an exported model's", "--backend openvino"]),
+    (["--precision", "f32"], ["--precision f32 is an exported model's", "--backend openvino"]),
+    (["--precision", "int8"], ["--precision int8 is an exported model's", "--backend openvino"]),
     (["--backend", "openvino", "--step", "1"], ["--step", "one set of weights"]),
     (["--backend", "openvino", "--step", "1", "--bag", "in.bag"], ["--step", "one set of weights"]),
     (["--keep_measured", "--compose", "model"], ["--keep_measured is --compose measured"]),
     (["--compose", "model", "--mask", "mask.png"], ["--mask marks where", "--compose model"]),
-], ids=["bf16_jax", "f32_jax", "step_openvino", "step_openvino_bag", "keep_measured_model",
-        "mask_model"])
+], ids=["bf16_jax", "f32_jax", "int8_jax", "step_openvino", "step_openvino_bag",
+        "keep_measured_model", "mask_model"])
 def test_cli_refuses_backend_flags_that_do_not_go_together(ckpt, frame, tmp_path, capsys, flags,
                                                             words):
     write_rgb(tmp_path / "rgb.png", frame["rgb"])

@@ -48,12 +48,14 @@ The compiled model is kept in JAX's persistent compilation cache (``--compile_ca
 ``--backend openvino`` (every mode; needs the ``[openvino]`` extra, checked before anything is
 read): ``--ckpt`` is then a model exported by ``python -m tdcnet_jax.export`` (the .onnx file or a
 folder holding ``model.onnx``), run by OpenVINO on the CPU at ``--precision`` f32 (default) or
-bf16 (the CPU's bf16 units, AMX or AVX512-BF16, where it has them). ``--precision`` is OpenVINO's
-inference precision only: with ``--backend jax`` it is refused, as the JAX model computes in the
-checkpoint's own ``model.dtype``. ``--backend onnxruntime`` (every mode; the ``[onnxruntime]``
-extra, or ``onnxruntime-gpu``) runs the same exported model with ONNX Runtime on its TensorRT or
-CUDA execution provider where installed, else the CPU, in f32 only (``--precision bf16`` is
-refused). The backend, its ONNX Runtime provider and the precision that ran are printed.
+bf16 (the CPU's bf16 units, AMX or AVX512-BF16, where it has them), or int8: the INT8 model of
+``export --int8`` (an OpenVINO model, a folder's ``model_int8.xml``, or that file). ``--precision``
+is the exported model's only: with ``--backend jax`` it is refused, as the JAX model computes in
+the checkpoint's own ``model.dtype``. ``--backend onnxruntime`` (every mode; the
+``[onnxruntime]`` extra, or ``onnxruntime-gpu``) runs the same exported .onnx model with ONNX
+Runtime on its TensorRT or CUDA execution provider where installed, else the CPU, in f32 only
+(``--precision bf16`` and ``int8`` are refused). The backend, its ONNX Runtime provider and the
+precision that ran are printed.
 
 The module, top to bottom: ``PredictOptions`` (one typed field per flag) and ``parse_options``,
 which makes them once from the command line; the checks made before any work (the backend,
@@ -81,6 +83,7 @@ from tdcnet_jax.evaluation import visualize
 from tdcnet_jax.export import onnxruntime_runtime, openvino_runtime
 from tdcnet_jax.predict import (
     EXPORTED_NAME,
+    INT8_NAME,
     DepthCompleter,
     compile_cache,
     completer_options,
@@ -99,7 +102,7 @@ from tdcnet_jax.predict.pipelined import atomic_path, pipelined
 from tdcnet_jax.runtime import host_memory, progress
 
 Backend = Literal["jax", "openvino", "onnxruntime"]
-Precision = Literal["f32", "bf16"]  # OpenVINO's INFERENCE_PRECISION_HINT (ONNX Runtime: f32)
+Precision = Literal["f32", "bf16", "int8"]  # int8: the model of export --int8
 PlyUpsampling = Literal["nearest", "edge_aware"]
 OutEncoding = Literal["32FC1", "16UC1"]
 BACKENDS: tuple[str, ...] = get_args(Backend)
@@ -180,10 +183,10 @@ def parse_options(argv: Sequence[str] | None) -> PredictOptions:
                              "installed (onnxruntime-gpu), else the CPU (the [onnxruntime] "
                              "extra), f32 only")
     parser.add_argument("--precision", default=None, choices=PRECISIONS,
-                        help="OpenVINO's inference precision, --backend openvino only: f32 "
-                             "(default, the JAX model's numbers) or bf16 (the CPU's bf16 units, "
-                             "AMX or AVX512-BF16: faster, less precise); --backend onnxruntime "
-                             "runs f32 only")
+                        help="the exported model's precision: f32 (default, the JAX model's "
+                             "numbers), bf16 (--backend openvino: the CPU's bf16 units, AMX or "
+                             "AVX512-BF16) or int8 (--backend openvino: the model of export "
+                             "--int8, a folder's model_int8.xml)")
     parser.add_argument("--rgb", help="colour image (8-bit, 3 channels) or folder")
     parser.add_argument("--depth",
                         help="raw depth registered to the colour image: 16-bit PNG in sensor "
@@ -259,9 +262,9 @@ def parse_options(argv: Sequence[str] | None) -> PredictOptions:
     if args.batch_size < 1:
         parser.error(f"--batch_size {args.batch_size}: expected >= 1")
     if args.backend == "jax" and args.precision is not None:
-        parser.error(f"--precision {args.precision} is OpenVINO's inference precision: give it "
-                     f"with --backend openvino (the JAX backend computes in the checkpoint's "
-                     f"model.dtype)")
+        parser.error(f"--precision {args.precision} is an exported model's precision: give it "
+                     f"with --backend openvino or onnxruntime (the JAX backend computes in the "
+                     f"checkpoint's model.dtype)")
     if args.backend == "onnxruntime" and args.precision not in (None, "f32"):
         parser.error(f"--precision {args.precision}: --backend onnxruntime runs f32 only; "
                      f"--backend openvino runs {args.precision}")
@@ -304,11 +307,11 @@ def _metres_range(flag: str, text: str | None, *,
 
 # ---- the checks before any work: the backend, the frames to read, every output
 
-def check_backend(backend: Backend, ckpt: str) -> None:
+def check_backend(backend: Backend, ckpt: str, precision: Precision | None = None) -> None:
     """What --backend needs, before any input is read or output written: openvino (or
     onnxruntime) installed and --ckpt an exported model; jax: --ckpt not an .onnx file (a
     folder may hold both)."""
-    exported = _exported_file(ckpt)
+    exported = _exported_file(ckpt, precision)
     if backend == "jax":
         if exported is not None and not pathlib.Path(ckpt).is_dir():
             raise InputError(f"--ckpt {ckpt}: an exported model; run it with --backend "
@@ -317,19 +320,26 @@ def check_backend(backend: Backend, ckpt: str) -> None:
     runtime = RUNTIMES[backend]
     if not runtime.available():
         raise InputError(runtime.MISSING)
+    if exported is not None and exported.suffix.lower() == ".xml" and backend != "openvino":
+        raise InputError(f"--ckpt {ckpt}: an OpenVINO model ({exported.name}); run it with "
+                         f"--backend openvino")
     if exported is None:
         path = pathlib.Path(ckpt)
-        what = (f"no {EXPORTED_NAME} in this folder" if path.is_dir() else
-                "not an .onnx file" if path.exists() else "no such file or folder")
+        name = INT8_NAME if precision == "int8" else EXPORTED_NAME
+        what = (f"no {name} in this folder" if path.is_dir() else
+                "not an .onnx or OpenVINO .xml file" if path.exists() else
+                "no such file or folder")
         raise InputError(f"--ckpt {ckpt}: {what}; --backend {backend} runs a model "
                          f"exported by python -m tdcnet_jax.export --ckpt CHECKPOINT --out "
-                         f"exported/{EXPORTED_NAME}")
+                         f"exported/{EXPORTED_NAME}"
+                         + (" --int8 --calibration SPEC" if precision == "int8" else ""))
 
 
-def _exported_file(ckpt: str) -> pathlib.Path | None:
-    """The exported model ``ckpt`` names (the file, or a folder's model.onnx), or None."""
-    file = exported_file(ckpt)
-    return file if file.is_file() and file.suffix.lower() == ".onnx" else None
+def _exported_file(ckpt: str, precision: Precision | None = None) -> pathlib.Path | None:
+    """The exported model ``ckpt`` names (the .onnx file or OpenVINO .xml, or a folder's
+    model.onnx, model_int8.xml for int8), or None."""
+    file = exported_file(ckpt, precision)
+    return file if file.is_file() and file.suffix.lower() in (".onnx", ".xml") else None
 
 
 def check_bag_output(src: pathlib.Path, dst: pathlib.Path) -> None:
@@ -351,8 +361,8 @@ def load_completer(backend: Backend, ckpt: str, step: int | None,
     if backend == "jax":
         return DepthCompleter.from_checkpoint(ckpt, step)
     try:
-        return DepthCompleter.from_checkpoint(_exported_file(ckpt), backend=backend,
-                                              precision=precision or "f32")
+        return DepthCompleter.from_checkpoint(_exported_file(ckpt, precision), backend=backend,
+                                              precision=precision)
     except (FileNotFoundError, ValueError) as e:  # the runtimes' one-line messages
         raise InputError(str(e)) from None
 
@@ -368,25 +378,25 @@ def _warm(completer: DepthCompleter, batch_size: int, precision: Precision | Non
               f"checkpoint's model.dtype)", flush=True)
         return
     completer.warmup((batch_size,))
-    asked = precision or "f32"
     ran = completer.precision
+    asked = precision or ("int8" if ran == "int8" else "f32")  # None: the file's own
     source = f"--precision {precision}" if precision else "the default"
     if completer.backend == "onnxruntime":
         main, *fallback = completer.providers
         also = f", falling back to {', '.join(fallback)}" if fallback else ""
         print(f"backend onnxruntime on {main}, precision {ran} ({source}{also}; "
-              f"{_exported_file(ckpt)})", flush=True)
+              f"{_exported_file(ckpt, precision)})", flush=True)
         return
     note = "" if ran == asked else f"; {asked} asked, this CPU has no {asked} units"
     print(f"backend openvino on the CPU, precision {ran} ({source}{note}; "
-          f"{_exported_file(ckpt)})", flush=True)
+          f"{_exported_file(ckpt, precision)})", flush=True)
 
 
 # ---- the modes: frames (a file each, or folders), then --bag
 
 def run(options: PredictOptions) -> None:
     """Validates every input, then completes and writes every frame (InputError on bad input)."""
-    check_backend(options.backend, options.ckpt)
+    check_backend(options.backend, options.ckpt, options.precision)
     cache = None
     if options.backend == "jax":
         cache = compile_cache.enable(compile_cache.resolve_dir(options.compile_cache))

@@ -13,7 +13,9 @@ TensorRT execution providers. By default the session gets, in this order, those 
 ``onnxruntime.get_available_providers()`` lists (ONNX Runtime gives each node to the first that
 runs it); ``providers=[...]`` forces a list (an unavailable name is a one-line UserError).
 ``providers`` is what the session really uses (ONNX Runtime drops a provider whose libraries
-fail to load). Precision: float32 only. ``metadata`` holds what the exporter stored: image size,
+fail to load). Precision: float32 only ("f32", "auto" or None); the INT8 model of ``export
+--int8`` is an OpenVINO model (docs/int8.md: ONNX Runtime's own INT8 ran slower than its
+float32 on CPUs). ``metadata`` holds what the exporter stored: image size,
 depth range and norm, the model config.
 """
 
@@ -27,7 +29,7 @@ import numpy as np
 
 from tdcnet_jax.errors import UserError
 
-PRECISIONS = ("f32", "auto")  # "auto" is f32: no reduced precision here yet
+PRECISIONS = ("f32", "auto", None)  # all float32
 PREFERRED = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")
 METADATA_KEY = "tdcnet_jax"  # the exporter's metadata_props entry (JSON)
 MISSING = ("the ONNX Runtime backend needs the onnxruntime package: pip install -e "
@@ -65,13 +67,12 @@ class OnnxRuntimeModel:
                  providers: Sequence[str] | None = None, num_threads: int | None = None):
         if precision not in PRECISIONS:
             raise UserError(f"precision {precision!r}: the onnxruntime backend runs f32 only "
-                            f"(bf16 runs with backend openvino)")
+                            f"({precision} runs with backend openvino)")
         if not os.path.isfile(path):
             raise FileNotFoundError(f"{path}: no exported model there (python -m "
                                     f"tdcnet_jax.export --ckpt DIR --out {path})")
         ort = _onnxruntime()
         self.path = os.fspath(path)
-        self.precision = "f32"
         installed = list(ort.get_available_providers())
         if providers is None:
             asked = default_providers(installed)
@@ -101,6 +102,7 @@ class OnnxRuntimeModel:
         self._output = self._session.get_outputs()[0].name
         meta = self._session.get_modelmeta().custom_metadata_map
         self.metadata = json.loads(meta[METADATA_KEY]) if METADATA_KEY in meta else {}
+        self.precision = "f32"
         shape = inputs["depth"].shape  # (batch, H, W): H, W static
         self.image_size = (int(shape[1]), int(shape[2]))
 

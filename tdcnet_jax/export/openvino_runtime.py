@@ -4,8 +4,11 @@
     depth = model(rgb, depth)   # (B, H, W, 3), (B, H, W) float32 model inputs -> (B, H, W)
 
 Needs only ``openvino`` and numpy at run time (neither JAX nor the exporter's ``onnx``).
-``precision``: "f32", "bf16" (the CPU's bf16 units, AMX or AVX512-BF16, where it has them) or
-"auto" (OpenVINO's default for the device, bf16 on such CPUs). The graph's batch dimension is
+``precision``: "f32", "bf16" (the CPU's bf16 units, AMX or AVX512-BF16, where it has them),
+"auto" (OpenVINO's default for the device, bf16 on such CPUs), "int8" (a model quantized by
+``python -m tdcnet_jax.export --int8``: its quantized layers in int8, the rest in f32) or None
+(the file's own: int8 for a quantized file, else f32). A quantized file runs only as "int8" or
+"auto", a float one never as "int8". The graph's batch dimension is
 free; each batch size gets its own compiled (static-shape) model, the first call per size
 compiling it. ``metadata`` holds what the exporter stored: image size, depth range and norm,
 the model config.
@@ -20,8 +23,9 @@ from typing import Any
 import numpy as np
 
 from tdcnet_jax.errors import UserError
+from tdcnet_jax.export.precision import check_precision
 
-PRECISIONS = {"f32": "f32", "bf16": "bf16", "auto": None}
+PRECISIONS = {"f32": "f32", "bf16": "bf16", "auto": None, "int8": "f32", None: None}
 METADATA_KEY = "tdcnet_jax"  # the exporter's metadata_props entry (JSON)
 MISSING = ("the OpenVINO backend needs the openvino package: pip install -e \".[openvino]\" in "
            "the tdcnet_jax checkout (or pip install 'tdcnet_jax[openvino]')")
@@ -47,16 +51,16 @@ def available() -> bool:
 class OpenVINOModel:
     """An exported TDCNet compiled by OpenVINO for ``device`` (default "CPU")."""
 
-    def __init__(self, path: str | os.PathLike, precision: str = "auto", device: str = "CPU",
-                 num_threads: int | None = None):
+    def __init__(self, path: str | os.PathLike, precision: str | None = "auto",
+                 device: str = "CPU", num_threads: int | None = None):
         if precision not in PRECISIONS:
-            raise UserError(f"precision {precision!r}; expected one of {tuple(PRECISIONS)}")
+            raise UserError(f"precision {precision!r}; expected one of "
+                            f"{tuple(k for k in PRECISIONS if k)}")
         if not os.path.isfile(path):
             raise FileNotFoundError(f"{path}: no exported model there (python -m "
                                     f"tdcnet_jax.export --ckpt DIR --out {path})")
         ov = _openvino()
         self.path = os.fspath(path)
-        self.precision = precision
         self.device = device
         self._core = ov.Core()
         try:
@@ -70,10 +74,12 @@ class OpenVINOModel:
             raise UserError(f"{path}: inputs {names}; expected 'rgb' and 'depth' (a model "
                              f"written by tdcnet_jax.export)")
         self.metadata = self._read_metadata()
+        self.quantized = self.metadata.get("precision") == "int8"
+        self.precision = precision = check_precision(self.path, precision, self.quantized)
         shape = self._model.input("depth").get_partial_shape()  # (batch, H, W), H, W static
         self.image_size = (shape[1].get_length(), shape[2].get_length())
         self._config: dict[str, Any] = {}
-        if PRECISIONS[precision]:
+        if PRECISIONS[precision] and not (self.quantized and precision == "auto"):
             self._config["INFERENCE_PRECISION_HINT"] = PRECISIONS[precision]
         if num_threads:
             self._config["INFERENCE_NUM_THREADS"] = int(num_threads)
@@ -97,7 +103,10 @@ class OpenVINOModel:
 
     @property
     def execution_precision(self) -> str:
-        """The precision OpenVINO chose (of the first compiled batch size), e.g. "bf16"."""
+        """The precision OpenVINO chose (of the first compiled batch size), e.g. "bf16"; "int8"
+        for a quantized model."""
+        if self.quantized:
+            return "int8"
         compiled = next(iter(self._compiled.values()), None) or self.compiled(1)
         return compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name()
 

@@ -57,14 +57,18 @@ def completer_options(checkpoint_config: Mapping[str, Any], where: str) -> dict:
 
 
 EXPORTED_NAME = "model.onnx"  # what an exported model's folder holds
+INT8_NAME = "model_int8.xml"  # and its INT8 quantization (export --int8), an OpenVINO model
 BACKENDS = ("jax", "openvino", "onnxruntime")
 EXPORTED_BACKENDS = ("openvino", "onnxruntime")  # what runs an exported model
 
 
-def exported_file(path) -> pathlib.Path:
-    """The file of an exported model ``path`` names: ``path`` itself, or a folder's model.onnx."""
+def exported_file(path, precision: str | None = None) -> pathlib.Path:
+    """The file of an exported model ``path`` names: ``path`` itself, or a folder's model.onnx
+    (its model_int8.xml for ``precision="int8"``)."""
     path = pathlib.Path(path)
-    return path / EXPORTED_NAME if path.is_dir() else path
+    if not path.is_dir():
+        return path
+    return path / (INT8_NAME if precision == "int8" else EXPORTED_NAME)
 
 
 def compose_rule(compose: str | None, keep_measured: bool = False, mask: Any = None) -> str:
@@ -124,6 +128,9 @@ class DepthCompleter:
         if providers is not None:
             raise UserError("providers: ONNX Runtime's execution providers, for "
                             "backend='onnxruntime' only")
+        if precision == "int8":
+            raise UserError("precision 'int8' runs a model exported with --int8: give "
+                            "backend='openvino' or 'onnxruntime' and the exported file or folder")
         model, variables, config = checkpoints.load(path, step)
         return cls(model, variables, **completer_options(config, str(path)))
 
@@ -133,9 +140,11 @@ class DepthCompleter:
         """An exported model (``python -m tdcnet_jax.export``: the .onnx file or a folder
         holding ``model.onnx``) run by OpenVINO (precision "f32", "bf16" or "auto") or by ONNX
         Runtime (``backend="onnxruntime"``: precision "f32" or "auto", which is f32;
+        "int8" (OpenVINO) runs the INT8 model of ``export --int8``, a folder's
+        ``model_int8.xml``;
         ``providers`` forces ONNX Runtime's execution providers, default TensorRT, CUDA, CPU
         as installed)."""
-        file = exported_file(path)
+        file = exported_file(path, precision)
         if backend == "onnxruntime":
             runner = onnxruntime_runtime.OnnxRuntimeModel(file, precision, providers)
         elif backend == "openvino":
