@@ -26,7 +26,9 @@ os.environ.setdefault("JAX_DEFAULT_PRNG_IMPL", "rbg")
 # (on one core the flag computes the same). Those tests run in a child pytest without it.
 DEFAULT_XLA_CHILD = "TDCNET_TEST_DEFAULT_XLA"
 O0_FLAG = "--xla_backend_optimization_level=0"
-XLA_TEST_FLAGS = "" if os.environ.get(DEFAULT_XLA_CHILD) else O0_FLAG
+# LLVM's costly passes off: about 10 % less compile time for the tiny train step (same loss).
+FAST_COMPILE_FLAGS = (O0_FLAG, "--xla_llvm_disable_expensive_passes=true")
+XLA_TEST_FLAGS = "" if os.environ.get(DEFAULT_XLA_CHILD) else " ".join(FAST_COMPILE_FLAGS)
 
 
 def xla_flags(devices: int = 1) -> str:
@@ -70,7 +72,8 @@ def pytest_pyfunc_call(pyfuncitem):
         return None
     env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")}
     env[DEFAULT_XLA_CHILD] = "1"
-    env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split() if f != O0_FLAG)
+    env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split()
+                                if f not in FAST_COMPILE_FLAGS)
     proc = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-p", "no:xdist",
          "--rootdir", str(pyfuncitem.config.rootpath), pyfuncitem.nodeid],
