@@ -175,8 +175,8 @@ def main():
     import openvino as ov
     import torch
 
-    from tdcnet_jax.configs import synthetic
     from tdcnet_jax.checkpoints.convert import from_torch_state_dict
+    from tdcnet_jax.configs import synthetic
     from tdcnet_jax.export import quantize, tdcnet_to_onnx
     from tdcnet_jax.export.onnxruntime_runtime import OnnxRuntimeModel
     from tdcnet_jax.export.openvino_runtime import OpenVINOModel

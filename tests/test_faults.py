@@ -403,6 +403,22 @@ def test_train_refuses_config_mistakes_in_one_line_before_any_work(train_env, tm
     assert not workdir.exists()
 
 
+def test_train_refuses_a_model_flag_that_the_init_from_weights_do_not_fit(train_env, tmp_path,
+                                                                          tiny_checkpoint):
+    workdir = tmp_path / "never"
+    line = _one_error_line(_train(train_env, workdir, f"--config.init_from={tiny_checkpoint}",
+                                  "--config.model.embed_dim=16"))
+    assert line == (f"error: init_from {tiny_checkpoint}: model.embed_dim is 8 in its config, 16 "
+                    f"on the command line; drop --config.model.embed_dim to fine-tune its "
+                    f"architecture, or set --config.init_from_strict=False to take only the "
+                    f"tensors that fit")
+    assert not workdir.exists()
+    line = _one_error_line(_train(train_env, workdir,
+                                  f"--config.init_from={tmp_path / 'no_such_run'}"))
+    assert str(tmp_path / "no_such_run") in line
+    assert not workdir.exists()
+
+
 def test_train_refuses_a_workdir_that_is_a_file(train_env, tmp_path):
     a_file = tmp_path / "a_file"
     a_file.write_text("x")

@@ -325,3 +325,33 @@ def test_init_from_with_too_few_frames_stops_before_training(tmp_path, synthetic
     assert "has 1 training frame," in message and "--config.data.val_fraction=0" in message
     assert not (tmp_path / "run" / "checkpoints").exists() or not any(
         (tmp_path / "run" / "checkpoints").iterdir())
+
+
+def test_the_source_architecture_wins_but_for_the_command_line_and_the_run_fields():
+    from tdcnet_jax.commands.train import explicit_model_fields
+
+    mine = {"embed_dim": 24, "decoder_features": 128, "dtype": "bfloat16", "remat": "none",
+            "branches": {"swin": {"depths": (2, 2, 6, 2), "drop_path_rate": 0.1}}}
+    source = {"embed_dim": 8, "decoder_features": 32, "dtype": "float32", "remat": "full",
+              "residual": True,
+              "branches": {"swin": {"depths": [1, 1, 1, 1], "drop_path_rate": 0.0,
+                                    "window_size": 4}}}
+    # not strict: a command-line field that differs from the source's is kept as given
+    got = warm_start.model_config_from_source(mine, source, {"decoder_features"}, strict=False)
+    assert got == {"embed_dim": 8, "decoder_features": 128, "dtype": "bfloat16", "remat": "none",
+                   "residual": True,
+                   "branches": {"swin": {"depths": [1, 1, 1, 1], "drop_path_rate": 0.1,
+                                         "window_size": 4}}}
+    with pytest.raises(warm_start.WarmStartError) as info:
+        warm_start.model_config_from_source(mine, source, {"branches.swin.depths"}, source="S")
+    assert str(info.value).startswith("init_from S: model.branches.swin.depths is [1, 1, 1, 1] "
+                                      "in its config, [2, 2, 6, 2] on the command line")
+    # the same value on the command line, or not strict: no refusal, the command line wins
+    same = dict(mine, embed_dim=8)
+    assert warm_start.model_config_from_source(same, source, {"embed_dim"})["embed_dim"] == 8
+    loose = warm_start.model_config_from_source(mine, source, {"embed_dim"}, strict=False)
+    assert loose["embed_dim"] == 24
+    assert explicit_model_fields(["--config", "c.py", "--config.model.embed_dim=16",
+                                  "--config.model.branches.swin.depths", "1,1,1,1",
+                                  "--config.init_from=x", "--workdir", "w"]) == {
+        "embed_dim", "branches.swin.depths"}

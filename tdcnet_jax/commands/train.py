@@ -39,6 +39,39 @@ def define_flags() -> None:
                       "training, evaluation)")
 
 
+def explicit_model_fields(argv: Sequence[str]) -> set[str]:
+    """The ``config.model`` fields the command line sets (``--config.model.X=V`` or
+    ``--config.model.X V``), as dotted names relative to ``model``."""
+    prefix = "--config.model."
+    return {a[len(prefix):].split("=", 1)[0] for a in argv if a.startswith(prefix)}
+
+
+def with_source_architecture(config, argv: Sequence[str]):
+    """``config`` with ``config.model`` taken from the ``init_from`` checkpoint's stored config
+    (``warm_start.model_config_from_source``; the command line's model flags still win)."""
+    import ml_collections  # noqa: PLC0415
+
+    from tdcnet_jax import checkpoints  # noqa: PLC0415
+    from tdcnet_jax.training import warm_start  # noqa: PLC0415
+
+    source = str(config.init_from)
+    try:
+        stored = checkpoints.load_config(source)
+    except FileNotFoundError as e:
+        raise checkpoints.CheckpointError(f"--config.init_from {source}: {e}") from None
+    if not stored.get("model"):
+        return config  # a checkpoint without a model config: the config's own model
+    explicit = explicit_model_fields(argv)
+    model = warm_start.model_config_from_source(
+        config.model.to_dict(), stored["model"], explicit, source=source,
+        strict=bool(config.get("init_from_strict", True)))
+    with config.unlocked():
+        config.model = ml_collections.ConfigDict(model)
+    kept = f" (the command line's {', '.join(sorted(explicit))} kept)" if explicit else ""
+    print(f"init_from {source}: the model's architecture from its config{kept}", flush=True)
+    return config
+
+
 def _train(argv: Sequence[str]) -> None:
     del argv
     if not FLAGS["verbosity"].present:
@@ -60,6 +93,8 @@ def _train(argv: Sequence[str]) -> None:
     # Before any work: the config's values, then the workdir (a workdir with checkpoints is
     # resumed).
     with cli.clean_errors(()):
+        if config.get("init_from"):
+            config = with_source_architecture(config, sys.argv[1:])
         validation.validate(config)
         cli.check_output_folder(FLAGS.workdir, "--workdir")
     if FLAGS.num_processes and FLAGS.num_processes > 1:

@@ -7,8 +7,9 @@
 The captures follow the layout of ``tdcnet_jax/data/rgbd_folder.py`` (RGB, raw depth,
 ground-truth depth, optional transparent-object masks, one camera file); the last 20 % of the
 scenes (or ``split.json``'s test scenes) are held out and evaluated at the end, beside the raw
-depth and inpainting baselines. Training starts at step 0 from ``init_from`` (the official
-architecture: the model fields stay those of configs/default.py) with a fresh optimizer, a
+depth and inpainting baselines. Training starts at step 0 from ``init_from`` (with its
+architecture: the train command takes the model fields from its stored config, those given as
+``--config.model.*`` flags aside) with a fresh optimizer, a
 learning rate ten times below the paper's and a few epochs, as a small set of one's own domain
 wants. The init_from weights are validated and saved as step 0: the kept checkpoint is the best
 on the validation slice, step 0 included (results.json's ``meta.selection`` says which step won

@@ -10,6 +10,11 @@ strict (default): the two variable trees must have the same paths and shapes; ot
 ``WarmStartError`` names the first parameter that differs. Not strict: every tensor whose path
 and shape match is taken, the others keep their fresh initialisation, and the report lists them
 (e.g. a variant model with another fusion or decoder width).
+
+The train command builds the model with the source's architecture (``model_config_from_source``:
+the model fields of the source checkpoint's stored config, but those given on the command line
+and the compute settings ``RUN_FIELDS``), so fine-tuning a run of any config needs no model
+flags.
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import pathlib
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
 import jax
@@ -32,6 +37,53 @@ from tdcnet_jax.training import steps
 
 class WarmStartError(UserError):
     """The source checkpoint does not fit the model (one line naming the parameter)."""
+
+
+# Model fields that say how the network computes or is regularised, not which weights it has:
+# a fine-tuning run keeps its own config's values for them.
+RUN_FIELDS = frozenset({"dtype", "remat", "branches.swin.drop_path_rate"})
+
+
+def _dotted(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """{"a": {"b": 1}} -> {"a.b": 1}; tuples as lists (a JSON-stored config's form)."""
+    out: dict[str, Any] = {}
+    for key, value in dict(tree).items():
+        if isinstance(value, Mapping) or (hasattr(value, "to_dict") and hasattr(value, "items")):
+            out.update(_dotted(dict(value), f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = list(value) if isinstance(value, (tuple, list)) else value
+    return out
+
+
+def _nested(dotted: Mapping[str, Any]) -> dict[str, Any]:
+    return traverse_util.unflatten_dict({tuple(k.split(".")): v for k, v in dotted.items()})
+
+
+def model_config_from_source(model_config: Mapping[str, Any], source_model: Mapping[str, Any],
+                             explicit: Iterable[str] = (), *, source: str = "init_from",
+                             strict: bool = True) -> dict[str, Any]:
+    """``model_config`` (``config.model``) with the architecture of the init_from checkpoint:
+    every field of ``source_model`` (the model config the source checkpoint stores) but
+    ``RUN_FIELDS`` and the ``explicit`` ones (dotted names such as ``"embed_dim"`` or
+    ``"branches.swin.depths"``: what the command line set) comes from the source.
+
+    Raises WarmStartError (one line) when an explicit field differs from the source's and
+    ``strict``: the source's weights would not fit. Returns the nested mapping ``create_model``
+    reads.
+    """
+    mine, theirs = _dotted(model_config), _dotted(source_model)
+    explicit = set(explicit)
+    if strict:
+        for key in sorted(explicit & set(theirs)):
+            if key in mine and key not in RUN_FIELDS and mine[key] != theirs[key]:
+                raise WarmStartError(
+                    f"init_from {source}: model.{key} is {theirs[key]} in its config, "
+                    f"{mine[key]} on the command line; drop --config.model.{key} to fine-tune "
+                    f"its architecture, or set --config.init_from_strict=False to take only "
+                    f"the tensors that fit")
+    merged = dict(mine)
+    merged.update({k: v for k, v in theirs.items() if k not in RUN_FIELDS and k not in explicit})
+    return _nested(merged)
 
 
 @dataclasses.dataclass(frozen=True)
