@@ -107,6 +107,7 @@ def accuracy(ckpt: str, frames: int) -> dict:
     from tdcnet_jax.export import onnx_file, quantize
     from tdcnet_jax.export.onnxruntime_runtime import OnnxRuntimeModel
     from tdcnet_jax.export.openvino_runtime import OpenVINOModel
+    from tdcnet_jax.predict import calibration as calibration_frames
 
     checkpoint = checkpoints.resolve(ckpt)
     model, variables, config = checkpoints.load(checkpoint)
@@ -114,7 +115,7 @@ def accuracy(ckpt: str, frames: int) -> dict:
     tmp = pathlib.Path(tempfile.mkdtemp(prefix="tdcnet_acc_"))
     f32 = onnx_file.export_checkpoint(checkpoint, tmp / "model.onnx")
     train = sources.parse_specs(str(data.train))[0]
-    calibration = quantize.calibration_inputs(f"{train.name}:{train.split}",
+    calibration = calibration_frames.calibration_inputs(f"{train.name}:{train.split}",
                                               tuple(data.image_size), float(data.depth_norm),
                                               data, frames)
     settings = quantize.quantize_int8(f32, tmp / "model_int8.xml", calibration, max_error=1.0)
@@ -181,6 +182,7 @@ def main():
     from tdcnet_jax.export.onnxruntime_runtime import OnnxRuntimeModel
     from tdcnet_jax.export.openvino_runtime import OpenVINOModel
     from tdcnet_jax.models import TDCNet
+    from tdcnet_jax.predict import calibration as calibration_frames
     from tdcnet_jax.runtime import compiler_options
 
     threads = os.cpu_count() or 1
@@ -194,7 +196,7 @@ def main():
     data = synthetic.get_config().data
     if args.data_dir:
         data.data_dir = args.data_dir
-    calibration = quantize.calibration_inputs(args.calibration, hw, 1.0, data,
+    calibration = calibration_frames.calibration_inputs(args.calibration, hw, 1.0, data,
                                               args.calibration_frames)
     settings = quantize.quantize_int8(path, path.with_name("tdcnet_int8.xml"), calibration,
                                       max_error=1.0)

@@ -30,9 +30,11 @@ except ImportError:
 from tdcnet_jax.commands.export import main as export_main  # noqa: E402
 from tdcnet_jax.commands.predict import main as predict_main  # noqa: E402
 from tdcnet_jax.errors import UserError  # noqa: E402
-from tdcnet_jax.export import quantize  # noqa: E402
 from tdcnet_jax.export.openvino_runtime import OpenVINOModel  # noqa: E402
-from tdcnet_jax.predict import DepthCompleter  # noqa: E402
+from tdcnet_jax.predict import (
+    DepthCompleter,  # noqa: E402
+    calibration,  # noqa: E402
+)
 
 N_FRAMES = 5
 HW = TINY_CKPT_HW
@@ -78,14 +80,14 @@ def exported(tiny_checkpoint, capture_folder, tmp_path_factory):
 def test_calibration_frames_are_spread_over_the_folder_and_preprocessed_like_predict(
         capture_folder):
     folder, frames = capture_folder
-    calib = quantize.calibration_inputs(str(folder), HW, 1.0, None, frames=3,
+    calib = calibration.calibration_inputs(str(folder), HW, 1.0, None, frames=3,
                                         depth_range=(0.0, TINY_CKPT_DEPTH_MAX))
     assert len(calib) == 3 and calib.source == str(folder)
     for k, i in enumerate((0, 2, 4)):  # evenly over 5 frames: first, middle, last
         rgb, depth = by_hand(frames[i], HW)
         np.testing.assert_allclose(calib.rgb[k], rgb, atol=1e-6)
         np.testing.assert_allclose(calib.depth[k], depth, atol=1e-6)  # mm -> m to 1 ulp
-    assert len(quantize.calibration_inputs(str(folder), HW, 1.0, None, frames=50)) == N_FRAMES
+    assert len(calibration.calibration_inputs(str(folder), HW, 1.0, None, frames=50)) == N_FRAMES
 
 
 def test_calibration_from_a_prepared_split_is_what_evaluation_reads(synthetic_tfds):
@@ -96,7 +98,7 @@ def test_calibration_from_a_prepared_split_is_what_evaluation_reads(synthetic_tf
 
     data = synthetic.get_config("tiny").data
     data.data_dir = str(synthetic_tfds)
-    calib = quantize.calibration_inputs("synthetic_transparent:train", data.image_size, 1.0,
+    calib = calibration.calibration_inputs("synthetic_transparent:train", data.image_size, 1.0,
                                         data, frames=2)
     loader = pipeline.make_eval_loader(ml_collections.ConfigDict(data),
                                        "synthetic_transparent:train", 1)

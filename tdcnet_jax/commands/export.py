@@ -84,14 +84,14 @@ def parse_options(argv: Sequence[str] | None) -> ExportOptions:
 
 def _calibration(options: ExportOptions, size: tuple[int, int] | None):
     from tdcnet_jax import checkpoints  # noqa: PLC0415
-    from tdcnet_jax.export import quantize  # noqa: PLC0415
+    from tdcnet_jax.predict import calibration  # noqa: PLC0415
 
     config = checkpoints.load_config(options.ckpt, options.step)
     data = checkpoints.eval_data_config(config.get("data"), config, options.ckpt)
     if options.data_dir is not None:
         data.data_dir = options.data_dir
     image_size = size or tuple(data.image_size)
-    return quantize.calibration_inputs(
+    return calibration.calibration_inputs(
         options.calibration, image_size, float(data.depth_norm), data,
         options.calibration_frames, options.depth_scale,
         (float(data.depth_min), float(data.depth_max)))
