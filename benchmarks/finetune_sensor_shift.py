@@ -6,7 +6,10 @@ Stages (each resumable; ``--stage`` runs one):
 - ``data``: two synthetic sets in the ``rgbd_folder`` layout, one view per scene at 240 x 320:
   the pre-training set with one sensor model and seed (default D435, seed 0, 200 scenes) and a
   small set with the other sensor model and another seed (default L515, seed 1, 40 scenes, the
-  last 20 % of the scenes its test split).
+  last 20 % of the scenes its test split). ``--pre_glass`` / ``--ft_glass`` choose what each
+  set's sensor reads over the glass (``sensor.GLASS_KINDS``: holes, see_through, refracted,
+  partial; default holes for both): e.g. ``--ft_glass see_through`` pre-trains on a stereo
+  camera's holes and fine-tunes on a time-of-flight camera that sees through the glass.
 - ``pretrain``: the narrow model of configs/synthetic.py trained on the first set.
 - ``finetune``: that model fine-tuned on the small set (``init_from`` = the pre-training workdir,
   lr ``--ft_lr``, ``--ft_epochs`` epochs).
@@ -40,9 +43,10 @@ SENSORS = {s.name.lower(): s for s in ss.SENSORS}
 
 
 def write_sensor_set(root: pathlib.Path, sensor: ss.SensorModel, num_scenes: int, seed: int,
-                     min_transparent_pixels: int = 150) -> int:
-    """``num_scenes`` scenes of seed ``seed`` seen by ``sensor`` only, in the rgbd_folder
-    layout (one view per scene; scenes with too little glass in view are skipped)."""
+                     min_transparent_pixels: int = 150, glass: str = "holes") -> int:
+    """``num_scenes`` scenes of seed ``seed`` seen by ``sensor`` only, reading ``glass`` over
+    the transparent objects, in the rgbd_folder layout (one view per scene; scenes with too
+    little glass in view are skipped)."""
     if (root / "camera.json").is_file():
         return sum(1 for _ in root.glob("*/rgb/*.png"))
     gen = sc.GeneratorConfig(num_scenes=max(num_scenes, 2), seed=seed)
@@ -50,7 +54,7 @@ def write_sensor_set(root: pathlib.Path, sensor: ss.SensorModel, num_scenes: int
     written = 0
     for i in range(num_scenes):
         scene, rigs, rngs = sc.scene_plan(gen, "train", i)
-        arrays = sc.view_arrays(scene, rigs[0], sensor, rngs[0][index], RENDER_HW)
+        arrays = sc.view_arrays(scene, rigs[0], sensor, rngs[0][index], RENDER_HW, glass)
         if int((arrays["mask"] > 0).sum()) < min_transparent_pixels:
             continue
         layouts.write_rgbd_folder_frame(root, f"scene{i:04d}", "0", rgb=arrays["rgb"],
@@ -100,6 +104,8 @@ def main() -> None:
                         choices=["all", "data", "pretrain", "finetune", "scratch", "report"])
     parser.add_argument("--pre_sensor", default="d435", choices=sorted(SENSORS))
     parser.add_argument("--ft_sensor", default="l515", choices=sorted(SENSORS))
+    parser.add_argument("--pre_glass", default="holes", choices=ss.GLASS_KINDS)
+    parser.add_argument("--ft_glass", default="holes", choices=ss.GLASS_KINDS)
     parser.add_argument("--pre_scenes", type=int, default=200)
     parser.add_argument("--ft_scenes", type=int, default=40)
     parser.add_argument("--pre_epochs", type=int, default=16)
@@ -112,7 +118,11 @@ def main() -> None:
     parser.add_argument("--tag", default="", help="suffix of the fine-tuning workdir")
     args = parser.parse_args()
     out = pathlib.Path(args.out).absolute()
-    pre_dir, ft_dir = out / f"pre_{args.pre_sensor}", out / f"ft_{args.ft_sensor}"
+    def set_name(sensor, glass):
+        return sensor if glass == "holes" else f"{sensor}_{glass}"
+
+    pre_dir = out / f"pre_{set_name(args.pre_sensor, args.pre_glass)}"
+    ft_dir = out / f"ft_{set_name(args.ft_sensor, args.ft_glass)}"
     from tdcnet_jax.runtime import host_memory  # noqa: PLC0415
 
     host_memory.retain_freed_memory()
@@ -120,8 +130,10 @@ def main() -> None:
               else [args.stage])
     figures = {"stages": stages}
     if "data" in stages:
-        n_pre = write_sensor_set(pre_dir, SENSORS[args.pre_sensor], args.pre_scenes, seed=0)
-        n_ft = write_sensor_set(ft_dir, SENSORS[args.ft_sensor], args.ft_scenes, seed=1)
+        n_pre = write_sensor_set(pre_dir, SENSORS[args.pre_sensor], args.pre_scenes, seed=0,
+                                 glass=args.pre_glass)
+        n_ft = write_sensor_set(ft_dir, SENSORS[args.ft_sensor], args.ft_scenes, seed=1,
+                                glass=args.ft_glass)
         figures["data"] = {args.pre_sensor: n_pre, args.ft_sensor: n_ft}
         print(f"data: {n_pre} {args.pre_sensor} frames in {pre_dir}, {n_ft} {args.ft_sensor} "
               f"frames in {ft_dir}", flush=True)

@@ -2,6 +2,7 @@
 
     pip install -e ".[camera]"
     python examples/realsense_live.py --ckpt checkpoints/transcg_official --out live/ --frames 100
+    python examples/realsense_live.py --backend openvino --precision int8 --ckpt exported
 
 Streams colour (bgr8) and depth (z16) at 640 x 480, aligns depth to colour with ``rs.align``
 (the model needs depth registered to the colour image), completes each frame with
@@ -64,7 +65,15 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--fps", type=int, default=30)
+    parser.add_argument("--backend", default="jax", choices=("jax", "openvino", "onnxruntime"),
+                        help="jax: --ckpt a checkpoint; openvino / onnxruntime: an exported model "
+                             "(python -m tdcnet_jax.export)")
+    parser.add_argument("--precision", default=None, choices=("f32", "bf16", "int8"),
+                        help="an exported model's precision (int8: export --int8's model, "
+                             "--backend openvino)")
     args = parser.parse_args()
+    if args.precision and args.backend == "jax":
+        parser.error("--precision is an exported model's: give --backend openvino")
     try:
         import pyrealsense2 as rs  # noqa: PLC0415
     except ImportError:
@@ -75,7 +84,9 @@ def main() -> None:
     from tdcnet_jax.runtime import host_memory  # noqa: PLC0415
 
     host_memory.retain_freed_memory()
-    completer = DepthCompleter.from_checkpoint(args.ckpt)
+    completer = DepthCompleter.from_checkpoint(args.ckpt, backend=args.backend,
+                                               precision=args.precision)  # None: the file's
+    print(f"backend {completer.backend}, precision {completer.precision}", flush=True)
     out = pathlib.Path(args.out) if args.out else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)

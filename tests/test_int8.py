@@ -172,7 +172,8 @@ def test_int8_refusals_are_one_line_and_leave_nothing(tiny_checkpoint, capture_f
 
     base = ["--ckpt", str(tiny_checkpoint), "--out", str(out), "--image_size", "64,80"]
     refused(base + ["--int8", "--calibration", str(folder), "--max_int8_error", "1e-6"],
-            "not written")
+            f"{out.with_name('model_int8.xml')}: not written; the INT8 model's error on the 5 "
+            f"calibration frames of {folder} is")
     refused(base + ["--int8"], "--int8 and --calibration go together")
     refused(base + ["--calibration", str(folder)], "--int8 and --calibration go together")
     refused(base + ["--int8", "--calibration", str(tmp_path / "none")], "no such folder")

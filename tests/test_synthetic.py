@@ -21,6 +21,7 @@ from tdcnet_jax.data import layouts
 from tdcnet_jax.data.synthetic import render as sr
 from tdcnet_jax.data.synthetic import scenes as sc
 from tdcnet_jax.data.synthetic import sensor as ss
+from tdcnet_jax.errors import UserError
 
 F = np.float32
 HW = (240, 320)
@@ -193,6 +194,65 @@ def test_opaque_depth_is_noisy_with_dropouts_at_edges(sensor):
     assert 0.6 < z.std() < 1.4 and abs(z.mean()) < 0.3  # noise of the modelled size
     p_edge, p_flat = np.concatenate(drop_edge).mean(), np.concatenate(drop_flat).mean()
     assert p_flat < 0.01 and p_edge > 10 * p_flat
+
+
+def _clean(sensor):
+    """``sensor`` without noise or random dropouts: what remains is the glass's failure kind."""
+    return dataclasses.replace(sensor, noise=(0.0, 0.0), speckle_dropout=0.0, edge_dropout=0.0,
+                               stereo_shadow=0, flying_pixels=0.0, dark_dropout=0.0)
+
+
+@pytest.mark.parametrize("sensor", ss.SENSORS, ids=lambda s: s.name)
+def test_see_through_glass_reads_the_background_everywhere_inside_the_mask(sensor):
+    for scene, cam, view, _ in _random_views(2, sensor, seed=3):
+        behind = sr.render(_without_glass(scene), cam).depth
+        raw = ss.raw_depth(view, _clean(sensor), np.random.default_rng(0), "see_through")
+        glass = view.transparent & (behind > 0)
+        assert glass.sum() > 100
+        np.testing.assert_array_equal(raw[glass], behind[glass])  # no holes, no glass surface
+        np.testing.assert_array_equal(raw[~view.transparent], view.depth[~view.transparent])
+
+
+def test_refracted_glass_reads_the_background_lengthened_and_biases_a_band_around_it():
+    for scene, cam, view, _ in _random_views(2, ss.D435, seed=4):
+        behind = sr.render(_without_glass(scene), cam).depth
+        raw = ss.raw_depth(view, _clean(ss.D435), np.random.default_rng(0), "refracted")
+        glass = view.transparent & (behind > 0)
+        ratio = raw[glass] / behind[glass] - 1
+        bias = ss.REFRACTION_BIAS
+        assert (ratio >= 0.5 * bias - 1e-6).all() and (ratio <= 1.5 * bias + 1e-6).all()
+        band = cv2.dilate(view.transparent.astype(np.uint8),
+                          np.ones((2 * ss.REFRACTION_BAND + 1,) * 2, np.uint8)) > 0
+        band &= ~view.transparent & (view.depth > 0)
+        assert band.sum() > 50
+        band_ratio = raw[band] / view.depth[band] - 1
+        assert (band_ratio >= 0.25 * bias - 1e-6).all() and (band_ratio <= 0.75 * bias + 1e-6).all()
+        far = ~band & ~view.transparent
+        np.testing.assert_array_equal(raw[far], view.depth[far])
+
+
+def test_partial_returns_read_the_glass_the_background_or_nothing_in_their_shares():
+    shares = []
+    for scene, cam, view, _ in _random_views(2, ss.L515, seed=5):
+        behind = sr.render(_without_glass(scene), cam).depth
+        raw = ss.raw_depth(view, _clean(ss.L515), np.random.default_rng(0), "partial")
+        glass = view.transparent & (behind > 0)
+        front = glass & (raw == view.depth)
+        back = glass & (raw == behind) & ~front
+        none = glass & (raw == 0)
+        assert (front | back | none).sum() == glass.sum()  # each pixel one of the three
+        shares.append([front.sum(), back.sum(), none.sum()])
+    front, back, none = np.sum(shares, axis=0) / np.sum(shares)
+    assert abs(front - ss.PARTIAL_FRONT) < 0.05 and abs(back - ss.PARTIAL_BEHIND) < 0.05
+    with pytest.raises(ValueError, match="expected one of"):
+        ss.raw_depth(view, ss.L515, np.random.default_rng(0), "mirror")
+
+
+def test_glass_kind_is_a_generator_setting_recorded_only_when_not_the_default():
+    assert "glass" not in sc.GeneratorConfig().to_json()
+    assert sc.GeneratorConfig(glass="see_through").to_json()["glass"] == "see_through"
+    with pytest.raises(UserError, match="GeneratorConfig.glass"):
+        sc.GeneratorConfig(glass="mirror")
 
 
 def test_sensor_model_rejects_too_few_holes():

@@ -112,16 +112,13 @@ def run(options: ExportOptions) -> None:
     calibration = _calibration(options, size)
     print(f"calibration: {len(calibration)} frames of {calibration.source}", flush=True)
     int8_out = quantize.int8_path(options.out)
-    # Both files are made in a temporary folder beside --out and moved in only when the INT8
-    # model passed its check: a refusal leaves nothing.
+    # The float32 file is made in a temporary folder beside --out and moved in only once the
+    # INT8 model passed its check (which writes it): a refusal leaves nothing.
     with tempfile.TemporaryDirectory(prefix=".tdcnet_export_", dir=options.out.parent) as tmp:
         f32 = onnx_file.export_checkpoint(options.ckpt, pathlib.Path(tmp) / options.out.name,
                                           options.step, size)
-        q = pathlib.Path(tmp) / int8_out.name
-        settings = quantize.quantize_int8(f32, q, calibration, options.max_int8_error)
+        settings = quantize.quantize_int8(f32, int8_out, calibration, options.max_int8_error)
         f32.replace(options.out)
-        q.with_suffix(".bin").replace(int8_out.with_suffix(".bin"))
-        q.replace(int8_out)
     for path in (options.out, int8_out, int8_out.with_suffix(".bin")):
         print(f"{path}  ({path.stat().st_size / 2**20:.1f} MiB)")
     print(f"int8 error on the calibration frames: {100 * settings['int8_error']:.2f} % of the "

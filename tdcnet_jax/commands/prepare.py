@@ -37,6 +37,9 @@ def _prepare(argv: list[str] | None) -> None:
     parser.add_argument("--sensors", default=None,
                         help="synthetic only: sensor models that record each view, e.g. D435 or "
                              "L515 (default D435,L515)")
+    parser.add_argument("--glass", default=None,
+                        help="synthetic only: what the sensors read over the glass: holes "
+                             "(default), see_through, refracted or partial")
     args = parser.parse_args(argv)
     # TFDS warns through absl about the folders it creates; errors reach the user as one line.
     logging.getLogger("absl").setLevel(logging.ERROR)
@@ -51,14 +54,16 @@ def _prepare(argv: list[str] | None) -> None:
             if value is not None and value < low:
                 raise cli.UsageError(f"{flag} {value}: expected an integer >= {low}")
         kwargs = {k: v for k, v in (("num_scenes", args.num_scenes), ("seed", args.seed),
-                                    ("sensors", args.sensors)) if v is not None}
+                                    ("sensors", args.sensors), ("glass", args.glass))
+                  if v is not None}
         try:
             synthetic.prepare(args.data_dir, **kwargs)
         except ValueError as e:  # prepared already with other generator settings
             raise PreparationError(str(e)) from e
         return
-    if args.num_scenes is not None or args.seed is not None or args.sensors is not None:
-        parser.error("--num_scenes, --seed and --sensors apply to --dataset synthetic only")
+    if any(v is not None for v in (args.num_scenes, args.seed, args.sensors, args.glass)):
+        parser.error("--num_scenes, --seed, --sensors and --glass apply to --dataset synthetic "
+                     "only")
     if not args.manual_dir:
         parser.error(f"--manual_dir (the extracted {args.dataset} download) is required")
     splits = None if args.splits is None else args.splits.split(",")

@@ -32,7 +32,7 @@ class Dataset:
 
 DATASETS: dict[str, Dataset] = {}
 # The generated dataset's defaults (``data.synthetic`` in the config, the prepare CLI).
-SYNTHETIC_DEFAULTS = {"num_scenes": 300, "seed": 0, "sensors": "D435,L515"}
+SYNTHETIC_DEFAULTS = {"num_scenes": 300, "seed": 0, "sensors": "D435,L515", "glass": "holes"}
 
 
 def register_dataset(name: str, builder: str | Any, *, generated: bool = False) -> Dataset:

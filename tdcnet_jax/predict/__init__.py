@@ -113,7 +113,7 @@ class DepthCompleter:
 
     @classmethod
     def from_checkpoint(cls, path, step: int | None = None, *, backend: str = "jax",
-                        precision: str = "auto",
+                        precision: str | None = "auto",
                         providers: Sequence[str] | None = None) -> DepthCompleter:
         """From a model checkpoint, a ``checkpoints/`` folder or a training workdir
         (``backend="jax"``), or from an exported model (``backend="openvino"`` or
@@ -135,13 +135,13 @@ class DepthCompleter:
         return cls(model, variables, **completer_options(config, str(path)))
 
     @classmethod
-    def from_exported(cls, path, precision: str = "auto", *, backend: str = "openvino",
+    def from_exported(cls, path, precision: str | None = "auto", *, backend: str = "openvino",
                       providers: Sequence[str] | None = None) -> DepthCompleter:
         """An exported model (``python -m tdcnet_jax.export``: the .onnx file or a folder
         holding ``model.onnx``) run by OpenVINO (precision "f32", "bf16" or "auto") or by ONNX
         Runtime (``backend="onnxruntime"``: precision "f32" or "auto", which is f32;
         "int8" (OpenVINO) runs the INT8 model of ``export --int8``, a folder's
-        ``model_int8.xml``;
+        ``model_int8.xml``; None runs a file at its own precision (int8 or f32);
         ``providers`` forces ONNX Runtime's execution providers, default TensorRT, CUDA, CPU
         as installed)."""
         file = exported_file(path, precision)

@@ -122,17 +122,20 @@ def synthetic_settings(*layers: Any) -> dict[str, Any]:
     for layer in layers:
         merged.update({k: v for k, v in dict(layer or {}).items() if v is not None})
     return {"synthetic_scenes": int(merged["num_scenes"]), "synthetic_seed": int(merged["seed"]),
-            "synthetic_sensors": str(merged["sensors"])}
+            "synthetic_sensors": str(merged["sensors"]),
+            "synthetic_glass": str(merged.get("glass", SYNTHETIC_DEFAULTS["glass"]))}
 
 
 def ensure_prepared(data_config: Any, specs: Sequence[str], *,
                     synthetic_scenes: int = SYNTHETIC_DEFAULTS["num_scenes"],
                     synthetic_seed: int = SYNTHETIC_DEFAULTS["seed"],
-                    synthetic_sensors: str = SYNTHETIC_DEFAULTS["sensors"]) -> None:
+                    synthetic_sensors: str = SYNTHETIC_DEFAULTS["sensors"],
+                    synthetic_glass: str = SYNTHETIC_DEFAULTS["glass"]) -> None:
     """Prepares what ``specs`` need and is not prepared under ``data_config.data_dir``.
 
     A generated dataset (the built-in ``synthetic_transparent``) is generated
-    (``synthetic.prepare`` with synthetic_scenes, synthetic_seed, synthetic_sensors); one
+    (``synthetic.prepare`` with synthetic_scenes, synthetic_seed, synthetic_sensors,
+    synthetic_glass); one
     prepared already with other settings raises PreparationError naming the folder. A real
     dataset is prepared from ``data_config.manual_dir.<name>`` when that is set (the data layer's
     DatasetNotFoundError names what is missing and where to download it); when it is not set,
@@ -152,7 +155,8 @@ def ensure_prepared(data_config: Any, specs: Sequence[str], *,
             # with these settings, so that scenes made with others are never used unnoticed.
             try:
                 synthetic.prepare(data_dir, num_scenes=synthetic_scenes, seed=synthetic_seed,
-                                  sensors=synthetic_sensors, config=store)
+                                  sensors=synthetic_sensors, glass=synthetic_glass,
+                                  config=store)
             except ValueError as e:
                 raise PreparationError(str(e)) from e
             continue

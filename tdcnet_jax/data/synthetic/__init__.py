@@ -19,7 +19,13 @@ What is in a sample (details in the three modules):
   glass, the background refracted (Snell, in and out of the solid), Fresnel reflections, specular
   highlights and bright edges;
 - ``depth``: sensor noise growing with distance, edge dropouts; over glass, holes on at least
-  half of each object's pixels and the background's (wrong) depth elsewhere.
+  half of each object's pixels and the background's (wrong) depth elsewhere (``glass="holes"``,
+  what the real datasets' stereo cameras do). Other failure kinds for every sensor of a run
+  (``prepare(glass=...)``, ``python -m tdcnet_jax.data.prepare --dataset synthetic --glass K``,
+  ``config.data.synthetic.glass``; ``sensor.GLASS_KINDS``): ``see_through`` (the background's
+  depth over the whole object, as time-of-flight cameras read clear glass), ``refracted`` (that
+  depth lengthened by a few per cent, and a band around the object by half as much) and
+  ``partial`` (in blobs: the glass's own surface, the background, or nothing).
 The transparent objects' true depth is thus absent from the input depth but inferable from the
 RGB (edges, highlights, distortion) and from context (objects rest on the table, whose depth the
 sensor reads around them).
@@ -54,7 +60,7 @@ def dataset_folder(data_dir: str | os.PathLike) -> pathlib.Path:
 
 def prepare(data_dir: str | os.PathLike, num_scenes: int = SYNTHETIC_DEFAULTS["num_scenes"],
             seed: int = SYNTHETIC_DEFAULTS["seed"], *, perspectives: int = 1,
-            sensors: Sequence[str] | str | None = None,
+            sensors: Sequence[str] | str | None = None, glass: str | None = None,
             config: str = "resized", keep_raw: bool = False, workers: int | None = None,
             num_threads: int | None = None) -> pathlib.Path:
     """Generates the scenes and prepares the TFDS dataset ``synthetic_transparent``.
@@ -65,6 +71,7 @@ def prepare(data_dir: str | os.PathLike, num_scenes: int = SYNTHETIC_DEFAULTS["n
         values give the same bytes.
       sensors: the sensor models that record each view ("D435", "L515"; a list or a
         comma-separated text; default both).
+      glass: what the sensors read over the glass (``sensor.GLASS_KINDS``; default "holes").
       config: the builder config, "resized" (240 x 320, default) or "native" (1280 x 720).
       keep_raw: keep DST/synthetic_transparent/raw (about 0.8 MB per scene) after the build;
         by default it is deleted, and regenerated if another config is prepared later.
@@ -82,6 +89,8 @@ def prepare(data_dir: str | os.PathLike, num_scenes: int = SYNTHETIC_DEFAULTS["n
     if isinstance(sensors, str):
         sensors = [v.strip() for v in sensors.split(",") if v.strip()]
     extra = {"sensors": tuple(sensors)} if sensors else {}
+    if glass:
+        extra["glass"] = str(glass)
     gen = GeneratorConfig(num_scenes=num_scenes, seed=seed, perspectives=perspectives, **extra)
     folder = dataset_folder(data_dir)
     record = folder / GENERATOR_FILE

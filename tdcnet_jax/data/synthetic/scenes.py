@@ -71,6 +71,9 @@ class GeneratorConfig:
     # Which sensor models record each view (names of sensor.SENSORS). Each sensor's views are
     # the same whichever others are chosen (every sensor has its own random stream).
     sensors: tuple[str, ...] = tuple(s.name for s in ss.SENSORS)
+    # What every sensor reads over the transparent objects (sensor.GLASS_KINDS): holes (the
+    # stereo cameras of the real datasets), see_through, refracted or partial returns.
+    glass: str = "holes"
 
     def __post_init__(self):
         h, w = self.render_size
@@ -88,6 +91,9 @@ class GeneratorConfig:
                 self.sensors):
             raise UserError(f"GeneratorConfig.sensors {self.sensors}: expected distinct names "
                              f"among {known}")
+        if self.glass not in ss.GLASS_KINDS:
+            raise UserError(f"GeneratorConfig.glass {self.glass!r}: expected one of "
+                            f"{ss.GLASS_KINDS}")
 
     @property
     def num_test(self) -> int:
@@ -100,6 +106,8 @@ class GeneratorConfig:
             del d["sensors"]  # the default: data generated before the option stays recognised
         else:
             d["sensors"] = list(self.sensors)
+        if self.glass == GeneratorConfig.glass:
+            del d["glass"]  # the default, as above
         return d
 
 
@@ -244,13 +252,14 @@ def _upsample(a: np.ndarray, render_size) -> np.ndarray:
 
 
 def view_arrays(scene: sr.Scene, rig, sensor: ss.SensorModel, rng: np.random.Generator,
-                render_size) -> dict[str, np.ndarray]:
+                render_size, glass: str = "holes") -> dict[str, np.ndarray]:
     """One camera's recording at render size: rgb (H, W, 3) uint8, depth / depth_gt (H, W)
-    uint16 in the sensor's PNG units, mask (H, W) uint8 (255 = transparent)."""
+    uint16 in the sensor's PNG units, mask (H, W) uint8 (255 = transparent); ``glass``: the
+    failure kind over the transparent objects (``sensor.GLASS_KINDS``)."""
     view = sr.render(scene, sensor_camera(sensor, *rig, render_size))
     return dict(
         rgb=ss.camera_rgb(view, sensor, rng, gain=float(rng.uniform(0.9, 1.1))),
-        depth=ss.to_png_units(ss.raw_depth(view, sensor, rng), sensor),
+        depth=ss.to_png_units(ss.raw_depth(view, sensor, rng, glass), sensor),
         depth_gt=ss.to_png_units(view.depth, sensor),
         mask=(view.transparent * 255).astype(np.uint8))
 
@@ -279,7 +288,7 @@ def generate_scene(raw_dir: str, scene_id: int, split: str, index: int,
         for sensor, rng in zip(ss.SENSORS, rngs[p]):
             if sensor.name not in config.sensors:
                 continue
-            arrays = view_arrays(scene, rig, sensor, rng, config.render_size)
+            arrays = view_arrays(scene, rig, sensor, rng, config.render_size, config.glass)
             if int((arrays["mask"] > 0).sum()) >= config.min_transparent_pixels:
                 valid[sensor.name].append(p)
             layouts.write_transcg_frame(

@@ -5,10 +5,19 @@ Raw depth (metres, 0 = missing), from a :class:`~tdcnet_jax.data.synthetic.rende
   for active stereo) with a spatially smooth component, a few random dropouts, and dropouts at
   depth discontinuities (D435: stereo shadow on the left of foreground edges; L515: mixed
   "flying" pixels between foreground and background, and dropouts on dark surfaces);
-- transparent objects: a hole over at least ``hole_fraction[0]`` (>= 1/2) of every object's
-  pixels, biased towards its silhouette and shaped by a smooth random field; the remaining pixels
-  read the depth of the opaque surface *behind* the glass along the same ray (the sensor looks
-  through it), with the same noise.
+- transparent objects, by the failure kind ``glass`` (``GLASS_KINDS``):
+  - ``"holes"`` (default; active stereo such as the D435): a hole over at least
+    ``hole_fraction[0]`` (>= 1/2) of every object's pixels, biased towards its silhouette and
+    shaped by a smooth random field; the remaining pixels read the depth of the opaque surface
+    *behind* the glass along the same ray (the sensor looks through it), with the same noise;
+  - ``"see_through"`` (time-of-flight or LiDAR through clear glass): no holes, every pixel of
+    the object reads the surface behind it;
+  - ``"refracted"``: no holes, the object's pixels read the surface behind it lengthened by
+    ``REFRACTION_BIAS`` (a smooth field between 1/2 and 3/2 of it), and a band of
+    ``REFRACTION_BAND`` pixels around the object by half of that;
+  - ``"partial"`` (partial returns): in smooth random blobs, an object pixel reads its own front
+    surface (the glass, ``PARTIAL_FRONT`` of the pixels), the surface behind it
+    (``PARTIAL_BEHIND``) or nothing (the rest).
 RGB: per-view gain, Gaussian noise, 8-bit quantisation.
 """
 
@@ -115,21 +124,64 @@ def transparent_holes(view: sr.Render, sensor: SensorModel, rng: np.random.Gener
     return holes
 
 
+GLASS_KINDS = ("holes", "see_through", "refracted", "partial")
+REFRACTION_BIAS = 0.06  # relative lengthening of the depth read through the glass
+REFRACTION_BAND = 3  # pixels around the object (at 240 x 320) biased by half of it
+PARTIAL_FRONT, PARTIAL_BEHIND = 0.3, 0.4  # shares of an object's pixels; the rest: no return
+
+
+def check_glass(glass: str, where: str = "glass") -> str:
+    if glass not in GLASS_KINDS:
+        raise ValueError(f"{where} {glass!r}: expected one of {GLASS_KINDS}")
+    return glass
+
+
+def _object_ranks(view: sr.Render, field: np.ndarray) -> np.ndarray:
+    """(H, W) float in [0, 1): each transparent pixel's rank of ``field`` within its object."""
+    ranks = np.zeros(view.index.shape, np.float32)
+    for i in np.unique(view.index[view.transparent]):
+        obj = view.index == i
+        order = np.argsort(np.argsort(field[obj], kind="stable"), kind="stable")
+        ranks[obj] = order / max(1, int(obj.sum()))
+    return ranks
+
+
 def noise_sigma(sensor: SensorModel, depth: np.ndarray) -> np.ndarray:
     """Standard deviation (metres) of the depth noise at ``depth`` (metres)."""
     a, b = sensor.noise
     return (a + b * depth * depth).astype(np.float32)
 
 
-def raw_depth(view: sr.Render, sensor: SensorModel, rng: np.random.Generator) -> np.ndarray:
-    """(H, W) float32 metres, 0 = missing: the sensor's reading of ``view`` (see module doc)."""
+def raw_depth(view: sr.Render, sensor: SensorModel, rng: np.random.Generator,
+              glass: str = "holes") -> np.ndarray:
+    """(H, W) float32 metres, 0 = missing: the sensor's reading of ``view`` (see module doc);
+    ``glass``: the failure kind over the transparent objects (``GLASS_KINDS``)."""
+    check_glass(glass)
     shape = view.depth.shape
     seen = np.where(view.transparent, view.background_depth, view.depth).astype(np.float32)
+    if glass == "refracted":
+        bias = np.float32(REFRACTION_BIAS) * np.clip(
+            1 + 0.5 * smooth_field(rng, shape, periods=(0.04, 0.15)), 0.5, 1.5)
+        band = cv2.dilate(view.transparent.astype(np.uint8),
+                          np.ones((2 * REFRACTION_BAND + 1,) * 2, np.uint8)).astype(bool)
+        band &= ~view.transparent & (seen > 0)
+        seen = np.where(view.transparent, seen * (1 + bias),
+                        np.where(band, seen * (1 + bias / 2), seen)).astype(np.float32)
+    partial = None
+    if glass == "partial":
+        ranks = _object_ranks(view, smooth_field(rng, shape, periods=(0.04, 0.15)))
+        front = view.transparent & (ranks < PARTIAL_FRONT)
+        behind = view.transparent & ~front & (ranks < PARTIAL_FRONT + PARTIAL_BEHIND)
+        seen = np.where(front, view.depth, seen).astype(np.float32)
+        partial = view.transparent & ~front & ~behind
     sigma = noise_sigma(sensor, seen)
     noise = 0.7 * rng.standard_normal(shape, dtype=np.float32) + 0.7 * smooth_field(rng, shape)
     depth = seen + sigma * noise
     missing = seen <= 0
-    missing |= transparent_holes(view, sensor, rng)
+    if glass == "holes":
+        missing |= transparent_holes(view, sensor, rng)
+    elif partial is not None:
+        missing |= partial
     missing |= rng.random(shape) < sensor.speckle_dropout
     edges, left_of_fg = depth_edges(seen)  # what the sensor sees: glass makes no edge
     opaque_edges = edges & ~view.transparent
