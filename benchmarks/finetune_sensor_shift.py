@@ -18,6 +18,11 @@ Stages (each resumable; ``--stage`` runs one):
 - ``report``: test RMSE etc. on the small set's test split of (a) the pre-trained model as is,
   (b) the fine-tuned one, (c) the one from scratch, beside the raw-depth and inpainting
   baselines; printed and written to ``OUT/report.json``.
+- ``curve`` (with ``--ft_frames 8 16 32 64``): (b) and (c) again on the first N frames of the
+  small set's train split (``rgbd_folder:train[:N]``, the same recipe: its epochs, so N / batch
+  steps per epoch), all scored on the same test split; the test RMSE against N of (a), (b), (c)
+  and both baselines is printed, written to ``OUT/curve.json`` and drawn in
+  ``OUT/finetune_frames.png``.
 
 The last line is the JSON line of ``tdcnet_jax.runtime.benchmarking.emit`` (benchmark
 ``finetune_sensor_shift``): the stages run, the frames written (``data``) and the report.
@@ -101,7 +106,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="runs/ft_exp")
     parser.add_argument("--stage", default="all",
-                        choices=["all", "data", "pretrain", "finetune", "scratch", "report"])
+                        choices=["all", "data", "pretrain", "finetune", "scratch", "report",
+                                 "curve"])
     parser.add_argument("--pre_sensor", default="d435", choices=sorted(SENSORS))
     parser.add_argument("--ft_sensor", default="l515", choices=sorted(SENSORS))
     parser.add_argument("--pre_glass", default="holes", choices=ss.GLASS_KINDS)
@@ -116,6 +122,11 @@ def main() -> None:
                         help="fine-tune with this fixed smooth-loss weight (beta_mode=fixed) "
                              "instead of restarting the loss-ratio rule at alpha")
     parser.add_argument("--tag", default="", help="suffix of the fine-tuning workdir")
+    parser.add_argument("--ft_frames", type=int, nargs="*", default=[],
+                        help="the curve stage's numbers of fine-tuning frames, e.g. 8 16 32 64")
+    parser.add_argument("--ft_val_fraction", type=float, default=0.0,
+                        help="data.val_fraction of the fine-tuning runs (a validation slice "
+                             "selects the kept step, step 0 included)")
     args = parser.parse_args()
     out = pathlib.Path(args.out).absolute()
     def set_name(sensor, glass):
@@ -126,8 +137,8 @@ def main() -> None:
     from tdcnet_jax.runtime import host_memory  # noqa: PLC0415
 
     host_memory.retain_freed_memory()
-    stages = (["data", "pretrain", "finetune", "scratch", "report"] if args.stage == "all"
-              else [args.stage])
+    stages = (["data", "pretrain", "finetune", "scratch", "report"]
+              + (["curve"] if args.ft_frames else []) if args.stage == "all" else [args.stage])
     figures = {"stages": stages}
     if "data" in stages:
         n_pre = write_sensor_set(pre_dir, SENSORS[args.pre_sensor], args.pre_scenes, seed=0,
@@ -145,6 +156,7 @@ def main() -> None:
     ft_cfg.batch_size = ft_cfg.eval_batch_size = args.batch_size
     ft_cfg.num_epochs = args.ft_epochs
     ft_cfg.optim.lr_milestones = (args.ft_epochs + 1,)
+    ft_cfg.data.val_fraction = args.ft_val_fraction
     if "pretrain" in stages:
         figures["pretrain"] = train(pre_cfg, out / "pretrain")
     if "finetune" in stages:
@@ -185,7 +197,67 @@ def main() -> None:
         figures["report"] = report
         figures["frames"] = {"pretraining": n_frames(pre_dir), "finetuning": n_frames(ft_dir),
                              "test_images": split["num_images"]}
+    if "curve" in stages:
+        figures["curve"] = frames_curve(args, out, ft_cfg)
     benchmarking.emit("finetune_sensor_shift", figures)
+
+
+def _rmse(results: dict, method: str = "model") -> float:
+    from tdcnet_jax import evaluation  # noqa: PLC0415
+
+    return float(evaluation.sets_of(results)["rgbd_folder:test"][method]["rmse"])
+
+
+def frames_curve(args, out: pathlib.Path, ft_cfg) -> dict:
+    """(b) and (c) on the first N train frames for each N of ``--ft_frames``; (a) and the
+    baselines on the same test split; OUT/curve.json and OUT/finetune_frames.png."""
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    from tdcnet_jax import evaluation  # noqa: PLC0415
+
+    done = out / "eval_pretrained" / evaluation.RESULTS_FILE  # the report stage's, if run
+    as_is = (evaluation.read_results(done) if done.is_file() else
+             evaluate(out / "pretrain", ft_cfg, out / "eval_pretrained"))
+    curve = {"frames": [], "finetuned": [], "scratch": [], "pretrained_as_is": _rmse(as_is),
+             "raw_depth": _rmse(as_is, "raw_depth"),
+             "inpainted_raw_depth": _rmse(as_is, "inpainted_raw_depth")}
+    for n in args.ft_frames:
+        cfg = ft_cfg.copy_and_resolve_references()
+        cfg.data.train = f"rgbd_folder:train[:{n}]"
+        ft = cfg.copy_and_resolve_references()
+        ft.optim.lr = args.ft_lr
+        train(ft, out / f"curve_finetune_n{n}", init_from=os.fspath(out / "pretrain"))
+        train(cfg.copy_and_resolve_references(), out / f"curve_scratch_n{n}")
+        curve["frames"].append(n)
+        for key, name in (("finetuned", "finetune"), ("scratch", "scratch")):
+            res = evaluation.read_results(out / f"curve_{name}_n{n}" / evaluation.RESULTS_FILE)
+            curve[key].append(_rmse(res))
+        print(f"curve: {n} frames: (a) {curve['pretrained_as_is']:.4f}  (b) fine-tuned "
+              f"{curve['finetuned'][-1]:.4f}  (c) scratch {curve['scratch'][-1]:.4f}  raw "
+              f"{curve['raw_depth']:.4f}  inpainted {curve['inpainted_raw_depth']:.4f}",
+              flush=True)
+    (out / "curve.json").write_text(json.dumps(curve, indent=2))
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+    ax.plot(curve["frames"], curve["finetuned"], "o-", label="(b) fine-tuned")
+    ax.plot(curve["frames"], curve["scratch"], "s-", label="(c) from scratch")
+    for key, style, label in (("pretrained_as_is", "k--", "(a) pre-trained, as is"),
+                              ("raw_depth", "r:", "raw depth"),
+                              ("inpainted_raw_depth", "m:", "inpainted raw depth")):
+        ax.axhline(curve[key], linestyle=style[1:], color=style[0], label=label)
+    ax.set_xscale("log", base=2)
+    ax.set_xticks(curve["frames"], [str(n) for n in curve["frames"]])
+    ax.set_xlabel("fine-tuning frames")
+    ax.set_ylabel("test RMSE over the transparent pixels (m)")
+    ax.set_title(f"pre-trained: {args.pre_sensor} {args.pre_glass}; fine-tuned: "
+                 f"{args.ft_sensor} {args.ft_glass}", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "finetune_frames.png")
+    print(f"curve: {out / 'curve.json'}, {out / 'finetune_frames.png'}")
+    return curve
 
 
 def n_frames(folder: pathlib.Path) -> int:
