@@ -45,17 +45,13 @@ The compiled model is kept in JAX's persistent compilation cache (``--compile_ca
 ``$JAX_COMPILATION_CACHE_DIR`` or ``~/.cache/tdcnet_jax/jax_cache``): the first run says
 "compiling..." once, later runs with the same checkpoint and batch size load it.
 
-``--backend openvino`` (every mode; needs the ``[openvino]`` extra, checked before anything is
-read): ``--ckpt`` is then a model exported by ``python -m tdcnet_jax.export`` (the .onnx file or a
-folder holding ``model.onnx``), run by OpenVINO on the CPU at ``--precision`` f32 (default) or
-bf16 (the CPU's bf16 units, AMX or AVX512-BF16, where it has them), or int8: the INT8 model of
-``export --int8`` (an OpenVINO model, a folder's ``model_int8.xml``, or that file). ``--precision``
-is the exported model's only: with ``--backend jax`` it is refused, as the JAX model computes in
-the checkpoint's own ``model.dtype``. ``--backend onnxruntime`` (every mode; the
-``[onnxruntime]`` extra, or ``onnxruntime-gpu``) runs the same exported .onnx model with ONNX
-Runtime on its TensorRT or CUDA execution provider where installed, else the CPU, in f32 only
-(``--precision bf16`` and ``int8`` are refused). The backend, its ONNX Runtime provider and the
-precision that ran are printed.
+``--backend openvino`` (every mode; the ``[openvino]`` extra, checked before anything is read):
+``--ckpt`` is a model of ``python -m tdcnet_jax.export`` (the file, or its folder), run on the
+CPU at ``--precision`` f32 (default), bf16 (AMX or AVX512-BF16 units) or int8 (``export
+--int8``'s OpenVINO model, a folder's ``model_int8.xml``); with ``--backend jax`` a precision is
+refused (the JAX model computes in the checkpoint's ``model.dtype``). ``--backend onnxruntime``
+(the ``[onnxruntime]`` extra, or ``onnxruntime-gpu``) runs the .onnx model on TensorRT or CUDA
+where installed, else the CPU, in f32 only. What ran (backend, provider, precision) is printed.
 
 The module, top to bottom: ``PredictOptions`` (one typed field per flag) and ``parse_options``,
 which makes them once from the command line; the checks made before any work (the backend,
