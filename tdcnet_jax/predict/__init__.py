@@ -41,10 +41,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from tdcnet_jax import checkpoints, inference
-from tdcnet_jax.data import camera, preprocess
+from tdcnet_jax.data import camera
 from tdcnet_jax.errors import UserError
 from tdcnet_jax.export import onnxruntime_runtime, openvino_runtime
 from tdcnet_jax.predict.frames import Frame, InputError, prepare_frame
+from tdcnet_jax.predict.frames import model_inputs as frame_model_inputs
 
 __all__ = ["DepthCompleter", "Frame", "InputError", "compose_rule", "completer_options"]
 
@@ -216,9 +217,7 @@ class DepthCompleter:
 
     def model_inputs(self, frame: Frame) -> tuple[np.ndarray, np.ndarray]:
         """(h, w, 3) float32 RGB in [0, 1] and (h, w) float32 depth / depth_norm, model size."""
-        rgb = preprocess.resize_rgb(frame.rgb, self.image_size) / np.float32(255.0)
-        depth = preprocess.resize_nearest(frame.depth, self.image_size)
-        return rgb.astype(np.float32), (depth / np.float32(self.depth_norm)).astype(np.float32)
+        return frame_model_inputs(frame, self.image_size, self.depth_norm)
 
     def predict_model_size(self, rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """The jitted model: (B, h, w, 3), (B, h, w) model inputs -> (B, h, w) metres."""

@@ -85,28 +85,25 @@ def _frame_folders(root: pathlib.Path) -> list[pathlib.Path]:
 
 
 def _folder_inputs(root: pathlib.Path, image_size: Sequence[int], depth_norm: float,
-                   frames: int, depth_scale: str | None,
+                   count: int, depth_scale: str | None,
                    depth_range: tuple[float, float]) -> Calibration:
-    from tdcnet_jax.data import camera, preprocess  # noqa: PLC0415
-    from tdcnet_jax.predict import frame_files  # noqa: PLC0415
+    from tdcnet_jax.data import camera  # noqa: PLC0415
+    from tdcnet_jax.data.rgbd_folder import CAMERA_FILES  # noqa: PLC0415
+    from tdcnet_jax.predict import frame_files, frames  # noqa: PLC0415
+
+    def camera_file(folder: pathlib.Path) -> pathlib.Path | None:
+        return next((folder / n for n in CAMERA_FILES if (folder / n).is_file()), None)
 
     jobs, scales = [], []
     for folder in _frame_folders(root):
-        cam_file = next((folder / n for n in ("camera.json", "camera.yaml", "camera.yml")
-                         if (folder / n).is_file()), None)
-        if cam_file is None and folder != root:
-            cam_file = next((root / n for n in ("camera.json", "camera.yaml", "camera.yml")
-                             if (root / n).is_file()), None)
+        cam_file = camera_file(folder) or (camera_file(root) if folder != root else None)
         cam = camera.read_camera_file(cam_file) if cam_file is not None else None
         found = frame_files.plan_jobs(folder / "rgb", folder / "depth", folder / "rgb", None)
         jobs += found
         scales += [frame_files.scales_for(depth_scale, str(cam_file) if cam_file else None,
                                           cam)] * len(found)
-    hw = (int(image_size[0]), int(image_size[1]))
-    rgbs, depths = [], []
-    for i in _evenly(len(jobs), frames):
-        frame, _ = frame_files.load_frame(jobs[i], scales[i], depth_range)
-        rgbs.append(preprocess.resize_rgb(frame.rgb, hw) / np.float32(255.0))
-        depths.append(preprocess.resize_nearest(frame.depth, hw) / np.float32(depth_norm))
-    return Calibration(np.stack(rgbs).astype(np.float32), np.stack(depths).astype(np.float32),
+    inputs = [frames.model_inputs(frame_files.load_frame(jobs[i], scales[i], depth_range)[0],
+                                  image_size, depth_norm)
+              for i in _evenly(len(jobs), count)]
+    return Calibration(np.stack([r for r, _ in inputs]), np.stack([d for _, d in inputs]),
                        str(root))

@@ -320,3 +320,13 @@ def check_intrinsics(k: np.ndarray, hw: tuple[int, int], frame_name: str) -> Non
         raise InputError(f"intrinsics: principal point ({cx:g}, {cy:g}) lies outside the "
                          f"{hw_text(hw)} frame {frame_name}; give K for this resolution "
                          f"(scale fx, cx by W/W0 and fy, cy by H/H0)")
+
+
+def model_inputs(frame: Frame, image_size: Sequence[int], depth_norm: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(h, w, 3) float32 RGB in [0, 1] and (h, w) float32 depth / depth_norm at the model's
+    ``image_size``: RGB bilinear, depth nearest (``preprocess``), as in training."""
+    hw = (int(image_size[0]), int(image_size[1]))
+    rgb = preprocess.resize_rgb(frame.rgb, hw) / np.float32(255.0)
+    depth = preprocess.resize_nearest(frame.depth, hw)
+    return rgb.astype(np.float32), (depth / np.float32(depth_norm)).astype(np.float32)
