@@ -35,8 +35,8 @@ from typing import Any
 import numpy as np
 
 from tdcnet_jax.errors import UserError
+from tdcnet_jax.export.openvino_runtime import METADATA_KEY
 
-METADATA_KEY = "tdcnet_jax"
 DEFAULT_FRAMES = 100
 DEFAULT_MAX_ERROR = 0.02  # 2 % of the mean depth, RMS (docs/int8.md)
 INT8_SUFFIX = "_int8"

@@ -48,7 +48,7 @@ def _dotted(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     """{"a": {"b": 1}} -> {"a.b": 1}; tuples as lists (a JSON-stored config's form)."""
     out: dict[str, Any] = {}
     for key, value in dict(tree).items():
-        if isinstance(value, Mapping) or (hasattr(value, "to_dict") and hasattr(value, "items")):
+        if isinstance(value, Mapping):
             out.update(_dotted(dict(value), f"{prefix}{key}."))
         else:
             out[f"{prefix}{key}"] = list(value) if isinstance(value, (tuple, list)) else value
