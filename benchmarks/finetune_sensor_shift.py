@@ -18,14 +18,23 @@ Stages (each resumable; ``--stage`` runs one):
 - ``report``: test RMSE etc. on the small set's test split of (a) the pre-trained model as is,
   (b) the fine-tuned one, (c) the one from scratch, beside the raw-depth and inpainting
   baselines; printed and written to ``OUT/report.json``.
+- ``choices`` (with ``--choice_frames N``): the fine-tuning recipe on the first N train frames
+  once per ``CHOICES`` entry (the recipe, then one ``config.finetune`` / ``optim`` field
+  changed: BatchNorm frozen, only fusion and decoder or only the decoder trained, a warm-up,
+  beta continued from the source run, lr x3 and /3), validated on ``--ft_val_fraction`` and
+  scored on the test split; printed and written to ``OUT/choices.json``.
 - ``curve`` (with ``--ft_frames 8 16 32 64``): (b) and (c) again on the first N frames of the
   small set's train split (``rgbd_folder:train[:N]``, the same recipe: its epochs, so N / batch
   steps per epoch), all scored on the same test split; the test RMSE against N of (a), (b), (c)
   and both baselines is printed, written to ``OUT/curve.json`` and drawn in
   ``OUT/finetune_frames.png``.
 
+``--ft_set KEY=VALUE`` (repeatable) sets config fields of every fine-tuning run, e.g.
+``--ft_set finetune.batch_norm=frozen``.
+
 The last line is the JSON line of ``tdcnet_jax.runtime.benchmarking.emit`` (benchmark
-``finetune_sensor_shift``): the stages run, the frames written (``data``) and the report.
+``finetune_sensor_shift``): the stages run, the frames written (``data``), the report, and the
+process's CPU and wall seconds.
 """
 
 from __future__ import annotations
@@ -34,6 +43,7 @@ import argparse
 import json
 import os
 import pathlib
+import time
 
 import numpy as np
 
@@ -44,6 +54,17 @@ from tdcnet_jax.data.synthetic import sensor as ss
 from tdcnet_jax.runtime import benchmarking
 
 RENDER_HW = (240, 320)
+# The choices stage's variants: config fields set on top of the recipe (and --ft_set).
+CHOICES = {
+    "recipe": {},
+    "batch_norm_frozen": {"finetune.batch_norm": "frozen"},
+    "train_fusion_decoder": {"finetune.trainable": "fusion_decoder"},
+    "train_decoder": {"finetune.trainable": "decoder"},
+    "warmup_10": {"optim.warmup_steps": 10},
+    "beta_continue": {"finetune.beta": "continue"},
+    "lr_x3": {"optim.lr": "x3"},
+    "lr_div3": {"optim.lr": "/3"},
+}
 SENSORS = {s.name.lower(): s for s in ss.SENSORS}
 
 
@@ -102,12 +123,27 @@ def evaluate(ckpt: pathlib.Path, config, out: pathlib.Path) -> dict:
     return evaluation.read_results(ev.results_path)
 
 
+def set_fields(config, fields) -> None:
+    """``fields``: {dotted name: value}; an lr of "x3" or "/3" scales the config's."""
+    for dotted, value in fields.items():
+        *parents, leaf = dotted.split(".")
+        node = config
+        for part in parents:
+            node = node[part]
+        if isinstance(value, str) and value[:1] in "x/" and leaf == "lr":
+            factor = float(value[1:])
+            value = node[leaf] * factor if value[0] == "x" else node[leaf] / factor
+        elif isinstance(value, str) and not isinstance(node[leaf], str):
+            value = type(node[leaf])(value)
+        node[leaf] = value
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="runs/ft_exp")
     parser.add_argument("--stage", default="all",
                         choices=["all", "data", "pretrain", "finetune", "scratch", "report",
-                                 "curve"])
+                                 "curve", "choices"])
     parser.add_argument("--pre_sensor", default="d435", choices=sorted(SENSORS))
     parser.add_argument("--ft_sensor", default="l515", choices=sorted(SENSORS))
     parser.add_argument("--pre_glass", default="holes", choices=ss.GLASS_KINDS)
@@ -127,7 +163,16 @@ def main() -> None:
     parser.add_argument("--ft_val_fraction", type=float, default=0.0,
                         help="data.val_fraction of the fine-tuning runs (a validation slice "
                              "selects the kept step, step 0 included)")
+    parser.add_argument("--ft_set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a config field of every fine-tuning run, e.g. "
+                             "finetune.batch_norm=frozen (repeatable)")
+    parser.add_argument("--choice_frames", type=int, default=0,
+                        help="the choices stage's number of fine-tuning frames (0: all)")
+    parser.add_argument("--choices", nargs="*", default=list(CHOICES), choices=list(CHOICES),
+                        help="the choices stage's variants")
     args = parser.parse_args()
+    started_cpu, started_wall = os.times(), time.perf_counter()
+    args.ft_fields = dict(item.split("=", 1) for item in args.ft_set)
     out = pathlib.Path(args.out).absolute()
     def set_name(sensor, glass):
         return sensor if glass == "holes" else f"{sensor}_{glass}"
@@ -162,6 +207,7 @@ def main() -> None:
     if "finetune" in stages:
         cfg = ft_cfg.copy_and_resolve_references()
         cfg.optim.lr = args.ft_lr
+        set_fields(cfg, args.ft_fields)
         if args.ft_beta is not None:
             cfg.loss.beta_mode, cfg.loss.alpha = "fixed", args.ft_beta
         figures["finetune"] = train(cfg, out / f"finetune{args.tag}",
@@ -199,6 +245,13 @@ def main() -> None:
                              "test_images": split["num_images"]}
     if "curve" in stages:
         figures["curve"] = frames_curve(args, out, ft_cfg)
+    if "choices" in stages:
+        figures["choices"] = choices_table(args, out, ft_cfg)
+    ended = os.times()
+    figures["cpu_s"] = round(sum(ended[:4]) - sum(started_cpu[:4]), 1)
+    figures["wall_s"] = round(time.perf_counter() - started_wall, 1)
+    print(f"CPU time {figures['cpu_s']:.0f} s (this process and its children), wall "
+          f"{figures['wall_s']:.0f} s")
     benchmarking.emit("finetune_sensor_shift", figures)
 
 
@@ -229,6 +282,7 @@ def frames_curve(args, out: pathlib.Path, ft_cfg) -> dict:
         cfg.data.train = f"rgbd_folder:train[:{n}]"
         ft = cfg.copy_and_resolve_references()
         ft.optim.lr = args.ft_lr
+        set_fields(ft, args.ft_fields)
         train(ft, out / f"curve_finetune_n{n}", init_from=os.fspath(out / "pretrain"))
         train(cfg.copy_and_resolve_references(), out / f"curve_scratch_n{n}")
         curve["frames"].append(n)
@@ -258,6 +312,32 @@ def frames_curve(args, out: pathlib.Path, ft_cfg) -> dict:
     fig.savefig(out / "finetune_frames.png")
     print(f"curve: {out / 'curve.json'}, {out / 'finetune_frames.png'}")
     return curve
+
+
+def choices_table(args, out: pathlib.Path, ft_cfg) -> dict:
+    """The recipe and each one-field change of it on the same frames; OUT/choices.json."""
+    from tdcnet_jax import evaluation  # noqa: PLC0415
+
+    n = args.choice_frames
+    table = {}
+    for name in args.choices:
+        cfg = ft_cfg.copy_and_resolve_references()
+        if n:
+            cfg.data.train = f"rgbd_folder:train[:{n}]"
+        cfg.optim.lr = args.ft_lr
+        set_fields(cfg, args.ft_fields)
+        set_fields(cfg, CHOICES[name])
+        workdir = out / f"choice_{name}_n{n or 'all'}"
+        train(cfg, workdir, init_from=os.fspath(out / "pretrain"))
+        res = evaluation.read_results(workdir / evaluation.RESULTS_FILE)
+        selection = res[evaluation.META].get("selection") or {}
+        table[name] = {"test_rmse": _rmse(res), "val_rmse": selection.get("val_rmse"),
+                       "step": selection.get("step"), "init_val_rmse":
+                       selection.get("init_val_rmse")}
+        print(f"choices: {name:22s} test RMSE {table[name]['test_rmse']:.4f}  kept step "
+              f"{table[name]['step']}", flush=True)
+    (out / f"choices_n{n or 'all'}.json").write_text(json.dumps(table, indent=2))
+    return table
 
 
 def n_frames(folder: pathlib.Path) -> int:

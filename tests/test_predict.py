@@ -259,7 +259,7 @@ def test_cli_single_frame_units_preview_and_point_cloud(completer, ckpt, frame, 
     out.parent.mkdir()
     argv = ["--ckpt", str(ckpt), "--rgb", str(rgb_path), "--depth", str(depth_path),
             "--out", str(out), "--keep_measured", "--mask", str(mask_path),
-            "--intrinsics", str(k_path), "--preview_range", "0.4,1.6"]
+            "--intrinsics", str(k_path), "--preview_range", "0.4,1.6", "--preview_width", "0"]
     assert main(argv) == 0
     assert sorted(p.name for p in out.parent.iterdir()) == [
         "completed.npy", "completed.ply", "completed.png", "completed_preview.png"]
@@ -306,6 +306,31 @@ def test_cli_single_frame_units_preview_and_point_cloud(completer, ckpt, frame, 
                  "--out", str(out_q), "--depth_scale", "0.00025"]) == 0
     plain = completer(frame["rgb"], frame["depth"])
     np.testing.assert_array_equal(read_png(out_q), np.rint(plain * 4000).astype(np.uint16))
+
+
+def test_cli_preview_panels_default_to_the_model_input_width(ckpt, frame, tmp_path):
+    rgb_path = write_rgb(tmp_path / "rgb.png", frame["rgb"])
+    depth_path = write_gray(tmp_path / "depth.png", frame["depth"])
+    out = tmp_path / "out" / "c.png"
+    out.parent.mkdir()
+    argv = ["--ckpt", str(ckpt), "--rgb", str(rgb_path), "--depth", str(depth_path),
+            "--out", str(out), "--preview_range", "0.4,1.6", "--quiet"]
+    assert main(argv) == 0
+    preview = read_png(tmp_path / "out" / "c_preview.png")[..., ::-1]
+    h, w = frame["depth"].shape
+    small = (MODEL_HW[1] * h // w, MODEL_HW[1])  # 90 x 120 frames shown at 48 x 64
+    layout, info = visualize.preview_figure(np.zeros((*small, 3), np.uint8), np.ones(small),
+                                            np.ones(small), (0.4, 1.6))
+    assert preview.shape == layout.shape
+    (r0, r1, c0, c1), (q0, q1, e0, e1) = info["panels"][:2]
+    assert (r1 - r0, c1 - c0) == small
+    np.testing.assert_array_equal(preview[r0:r1, c0:c1], cv2.resize(
+        frame["rgb"], small[::-1], interpolation=cv2.INTER_AREA))
+    # the raw depth by nearest pixel: a hole in the frame is a hole (grey) in the panel
+    nearest = cv2.resize(frame["depth"], small[::-1], interpolation=cv2.INTER_NEAREST)
+    holes = np.all(preview[q0:q1, e0:e1] == visualize.HOLE_COLOR, axis=-1)
+    assert nearest.min() == 0 and np.array_equal(holes, nearest == 0)
+    assert _status(argv[:-1] + ["--preview_width", "-1"]) == 2
 
 
 def test_cli_folders_mm_and_m_frames_agree(ckpt, frame, tmp_path, capsys):

@@ -29,6 +29,7 @@ from tdcnet_jax.checkpoints.manager import (
     TRAIN_ITEMS,
     VAL_METRIC,
     TrainCheckpointManager,
+    load_host_state,
 )
 from tdcnet_jax.checkpoints.model_files import (
     CheckpointError,
@@ -44,6 +45,6 @@ __all__ = [
     "CONFIG_ITEM", "DAMAGED_SUFFIX", "DATA_ITEM", "HOST_ITEM", "MODEL_DATA_FIELDS", "MODEL_ITEM",
     "REQUIRED_DATA_FIELDS", "STEP_METADATA", "TRAIN_ITEM", "TRAIN_ITEMS", "VAL_METRIC",
     "CheckpointError", "TrainCheckpointManager", "checkpoint_damage", "eval_data_config",
-    "is_model_checkpoint", "load", "load_config", "quiet_abandoned_reads", "resolve",
-    "save_model", "set_aside", "set_aside_damaged_steps", "step_metric", "step_numbers",
+    "is_model_checkpoint", "load", "load_config", "load_host_state", "quiet_abandoned_reads",
+    "resolve", "save_model", "set_aside", "set_aside_damaged_steps", "step_metric", "step_numbers",
 ]

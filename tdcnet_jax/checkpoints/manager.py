@@ -172,6 +172,16 @@ class TrainCheckpointManager:
         self.close()
 
 
+def load_host_state(directory: str | pathlib.Path) -> dict | None:
+    """The host loop's state stored in one training step's folder (the scheduler's among it);
+    None where the folder has none (a converted checkpoint) or it cannot be read."""
+    try:
+        state = json.loads((pathlib.Path(directory) / HOST_ITEM / "metadata").read_text())
+    except (OSError, ValueError):
+        return None
+    return state if isinstance(state, dict) else None
+
+
 def _dotted(tree: Mapping[str, Any], prefix: str) -> dict[str, Any]:
     out = {}
     for key, value in tree.items():

@@ -14,14 +14,15 @@ written; bad input ends with one ``error: ...`` line and exit status 2
 
 Outputs, beside ``--out``: ``C.png`` the completed depth as a 16-bit PNG in the input's units
 (millimetres for float-metre input; values that do not fit 16 bits are written as 0),
-``C_preview.png`` (``visualize.preview_figure``: titled panels RGB | raw depth | completed
+``C_preview.png`` (``visualize.preview_figure``, each panel at most ``--preview_width`` pixels
+wide, default the model's input width: titled panels RGB | raw depth | completed
 depth | |completed - raw| where the raw depth is valid, the two depth panels on one colour range
 with a colour bar in metres, the difference with its own, missing depth in grey), and ``C.ply`` a
 coloured point cloud (metres, camera frame: x right, y down, z forward) when ``--intrinsics``
 is given. With folders, frames are paired by file stem and the outputs are named after it;
 progress is a bar on a terminal, a line per 10 % in a log, nothing with ``--quiet``.
 
-``C.npy`` is the same depth as float32 metres, and the ``.ply`` is nearest-upsampled, so without
+``C.npy`` is the same depth as float32 metres; the ``.ply`` is nearest-upsampled, without
 "flying pixels" between surfaces (``--clip`` keeps a depth range). The depth scale used is
 printed with where it came from (``--depth_scale``, the ``--intrinsics`` camera file's
 ``depth_scale``, the RealSense model its ``name`` / ``camera_name`` names, or the default), and
@@ -31,19 +32,14 @@ scale of integer depth only: float depth (EXR, float .npy/.tiff) is metres unles
 (``width``/``height``, ...) that differs from the frames' is scaled to them when the aspect
 ratio is the same (one line says so) and refused otherwise.
 
-Folders and bags run as a pipeline (``tdcnet_jax.predict.pipelined``, ``PIPELINE_DEPTH``
-batches deep): the next frames are read and decoded, and the last ones written, while the model
-runs; the outputs, their order and the lines printed are the one-at-a-time loop's. Each frame's
-files are written under temporary names and renamed once all are written, so an error leaves
-the frames before it whole and nothing of the one it stopped at.
-
-``--bag IN --out OUT``: a ROS 1 (.bag) or ROS 2 (folder) bag of colour and depth images is
-completed into a new bag of the same kind (``tdcnet_jax.predict.ros_bags``; needs the ``[ros]``
-extra).
-
-The compiled model is kept in JAX's persistent compilation cache (``--compile_cache``, default
-``$JAX_COMPILATION_CACHE_DIR`` or ``~/.cache/tdcnet_jax/jax_cache``): the first run says
-"compiling..." once, later runs with the same checkpoint and batch size load it.
+Folders and bags run as a pipeline (``predict.pipelined``, ``PIPELINE_DEPTH`` batches deep):
+the next frames are read and the last ones written while the model runs, with the outputs,
+order and lines of the one-at-a-time loop. A frame's files are written under temporary names
+and renamed once all are, so an error leaves nothing of the frame it stopped at.
+``--bag IN --out OUT``: a ROS 1 (.bag) or ROS 2 (folder) bag is completed into a new bag of
+the same kind (``predict.ros_bags``; the ``[ros]`` extra). The compiled model is kept in JAX's
+persistent compilation cache (``--compile_cache``, default ``$JAX_COMPILATION_CACHE_DIR`` or
+``~/.cache/tdcnet_jax/jax_cache``): later runs with the same checkpoint and batch size load it.
 
 ``--backend openvino`` (every mode; the ``[openvino]`` extra, checked before anything is read):
 ``--ckpt`` is a model of ``python -m tdcnet_jax.export`` (the file, or its folder), run on the
@@ -53,11 +49,9 @@ refused (the JAX model computes in the checkpoint's ``model.dtype``). ``--backen
 (the ``[onnxruntime]`` extra, or ``onnxruntime-gpu``) runs the .onnx model on TensorRT or CUDA
 where installed, else the CPU, in f32 only. What ran (backend, provider, precision) is printed.
 
-The module, top to bottom: ``PredictOptions`` (one typed field per flag) and ``parse_options``,
-which makes them once from the command line; the checks made before any work (the backend,
-the frames to read, every output writable by a real write); the model; the modes (frames,
-a file each or folders paired by stem; ``--bag``). The library (``tdcnet_jax.predict``) gets
-plain arguments, never the options.
+Top to bottom: ``PredictOptions`` (a typed field per flag) and ``parse_options``; the checks
+made before any work (backend, frames, every output writable by a real write); the model; the
+modes (frames, ``--bag``). The library (``tdcnet_jax.predict``) never gets the options.
 """
 
 from __future__ import annotations
@@ -115,10 +109,8 @@ PIPELINE_DEPTH = 2  # batches read ahead of the model and written behind it (0: 
 class PredictOptions:
     """The command's options, one field per flag (``parse_options``; defaults as the flags').
 
-    --ckpt, --depth_scale, --intrinsics and --compile_cache keep the text as typed: the messages
-    quote it, and the last three are not only paths (a RealSense model name; fx,fy,cx,cy;
-    'none'). --clip and --preview_range are parsed to (MIN, MAX) metres; the choices
-    (``Backend``, ...) are checked by the parser.
+    --ckpt, --depth_scale, --intrinsics and --compile_cache keep the text as typed (quoted in
+    messages; not only paths). --clip and --preview_range are parsed to (MIN, MAX) metres.
     """
 
     ckpt: str
@@ -142,6 +134,7 @@ class PredictOptions:
     clip: tuple[float, float] | None = None  # metres
     ply_upsampling: PlyUpsampling = "nearest"
     preview_range: tuple[float, float] | None = None  # metres
+    preview_width: int | None = None  # pixels per panel; None: the model's input width
     quiet: bool = False
     # --bag mode
     color_topic: str | None = None
@@ -242,6 +235,9 @@ def parse_options(argv: Sequence[str] | None) -> PredictOptions:
                         help="MIN,MAX metres of the preview's depth colours (default: per "
                              "frame, the 2nd-98th percentiles of the raw and completed depth, "
                              "widened to whole centimetres)")
+    parser.add_argument("--preview_width", type=int, default=None,
+                        help="pixels per preview panel, for wider frames (default: the model's "
+                             "input width, where the depth is completed; 0: the frame's)")
     parser.add_argument("--quiet", action="store_true",
                         help="no progress bar or progress lines (the per-frame lines stay)")
     args = parser.parse_args(argv)
@@ -255,8 +251,10 @@ def parse_options(argv: Sequence[str] | None) -> PredictOptions:
     if args.mask and compose == "model":
         parser.error("--mask marks where the measured depth is overridden: --compose model "
                      "uses the prediction everywhere")
-    if args.batch_size < 1:
-        parser.error(f"--batch_size {args.batch_size}: expected >= 1")
+    for flag, value, low in (("--batch_size", args.batch_size, 1),
+                             ("--preview_width", args.preview_width or 0, 0)):
+        if value < low:
+            parser.error(f"{flag} {value}: expected >= {low}")
     if args.backend == "jax" and args.precision is not None:
         parser.error(f"--precision {args.precision} is an exported model's precision: give it "
                      f"with --backend openvino or onnxruntime (the JAX backend computes in the "
@@ -277,9 +275,9 @@ def parse_options(argv: Sequence[str] | None) -> PredictOptions:
         clip=_metres_range("--clip", args.clip, non_negative=True),
         ply_upsampling=args.ply_upsampling,
         preview_range=_metres_range("--preview_range", args.preview_range, non_negative=False),
-        quiet=args.quiet, color_topic=args.color_topic, depth_topic=args.depth_topic,
-        info_topic=args.info_topic, tolerance=args.tolerance, out_topic=args.out_topic,
-        out_encoding=args.out_encoding, copy_input=args.copy_input)
+        preview_width=args.preview_width, quiet=args.quiet, color_topic=args.color_topic,
+        depth_topic=args.depth_topic, info_topic=args.info_topic, tolerance=args.tolerance,
+        out_topic=args.out_topic, out_encoding=args.out_encoding, copy_input=args.copy_input)
 
 
 def _path(text: str | None) -> pathlib.Path | None:
@@ -435,6 +433,8 @@ def run_frames(options: PredictOptions, cache: pathlib.Path | None) -> None:
     _warm(completer, options.batch_size, options.precision, options.ckpt, cache)
     said: set = set()
     batch_size, compose = options.batch_size, options.compose
+    panel_width = (completer.image_size[1] if options.preview_width is None
+                   else options.preview_width)
 
     def read(chunk: list[frame_files.Job]) -> tuple[list, list[tuple[Frame, str]]]:
         return chunk, [frame_files.load_frame(job, scales, depth_range, options.color_order)
@@ -455,7 +455,7 @@ def run_frames(options: PredictOptions, cache: pathlib.Path | None) -> None:
                 cloud = camera.point_cloud(
                     completer.finish(frame, p, compose, options.ply_upsampling),
                     frame.rgb, ks[frame.hw], options.clip)
-            write_outputs(job, frame, depth, options.preview_range, cloud)
+            write_outputs(job, frame, depth, options.preview_range, cloud, panel_width)
             bar.write(f"{job.out}  ({hw_text(frame.hw)}, completed depth "
                       f"{float(depth.min()):.3f}-{float(depth.max()):.3f} m)")
             bar.update(1)
@@ -480,8 +480,10 @@ def _say_scale(frame: Frame, source: str, said: set) -> None:
 
 def write_outputs(job: frame_files.Job, frame: Frame, completed: np.ndarray,
                   preview_range: tuple[float, float] | None,
-                  cloud: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
-    """Writes the frame's outputs; returns the preview's metadata (``preview_figure``).
+                  cloud: tuple[np.ndarray, np.ndarray] | None = None,
+                  panel_width: int | None = None) -> dict:
+    """Writes the frame's outputs; returns the preview's metadata (``preview_figure``, its
+    panels at most ``panel_width`` pixels wide; None or 0: the frame's width).
 
     Each file is written under a temporary name beside it, and all are renamed once every one
     is written: an error leaves none of this frame's outputs (nor a partial file)."""
@@ -492,7 +494,7 @@ def write_outputs(job: frame_files.Job, frame: Frame, completed: np.ndarray,
         visualize.write_png(tmp(job.out), preprocess.metres_to_units(completed, frame.unit))
         np.save(tmp(job.npy), completed.astype(np.float32))
         preview, info = visualize.preview_figure(frame.rgb, frame.depth, completed,
-                                                 preview_range)
+                                                 preview_range, panel_width=panel_width or None)
         visualize.write_png(tmp(job.preview), preview)
         if cloud is not None:
             camera.write_ply(tmp(job.ply), *cloud)

@@ -26,6 +26,13 @@ def get_config() -> ml_collections.ConfigDict:
     # and lists the newly initialised ones.
     config.init_from = ""
     config.init_from_strict = True
+    # Small-data fine-tuning choices (tdcnet_jax.training.finetune; configs/finetune.py says
+    # which the measurements chose): the parts the optimizer updates ("all", "fusion_decoder",
+    # "decoder" or a comma list of parameter scopes), BatchNorm "update" (batch statistics) or
+    # "frozen" (the source's running statistics), and beta "restart" (at loss.alpha) or
+    # "continue" (the init_from run's final beta; needs init_from).
+    config.finetune = ml_collections.ConfigDict(
+        dict(trainable="all", batch_norm="update", beta="restart"))
 
     # Model attributes (tdcnet_jax.models.TDCNet); the defaults are the official architecture.
     config.model = ml_collections.ConfigDict(
@@ -103,6 +110,7 @@ def get_config() -> ml_collections.ConfigDict:
     config.optim.eps = 1e-8
     config.optim.lr_milestones = (15, 30)  # epochs at which lr is multiplied by lr_gamma
     config.optim.lr_gamma = 0.1
+    config.optim.warmup_steps = 0  # linear lr warm-up over the first updates; 0 = none
 
     config.batch_size = 16  # global batch, over all devices and hosts
     # XLA:CPU's instruction scheduler for the train step (no effect on GPU/TPU): "auto" (and

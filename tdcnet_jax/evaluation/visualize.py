@@ -43,26 +43,46 @@ def colorize_depth(depth: np.ndarray, vmin: float, vmax: float, colormap: str = 
                          f"{sorted(COLORMAPS)}")
     if not (np.isfinite(vmin) and np.isfinite(vmax) and vmax > vmin):
         raise ValueError(f"colorize_depth: range [{vmin}, {vmax}]: expected finite vmin < vmax")
-    depth = depth.astype(np.float64)
     valid = np.isfinite(depth) & (depth > 0)
-    level = np.clip((np.where(valid, depth, vmin) - vmin) / (vmax - vmin), 0.0, 1.0)
-    level = np.round(level * 255).astype(np.uint8)
+    return _colour_levels(_levels(depth, valid, vmin, vmax), valid, colormap, invalid_color)
+
+
+def _levels(values: np.ndarray, valid: np.ndarray, vmin: float, vmax: float) -> np.ndarray:
+    """(H, W) uint8 colour-map levels: [vmin, vmax] -> 0..255 (clipped, rounded half to
+    even), 0 where not ``valid``; float32 in place, about four times faster than float64."""
+    level = np.asarray(values, np.float32) - np.float32(vmin)
+    level *= np.float32(255.0 / (vmax - vmin))
+    np.clip(level, 0.0, 255.0, out=level)
+    level[~valid] = 0.0
+    return np.rint(level, out=level).astype(np.uint8)
+
+
+def _colour_levels(level: np.ndarray, valid: np.ndarray, colormap: str,
+                   outside: np.ndarray | tuple[int, int, int]) -> np.ndarray:
+    """(H, W, 3) uint8 R, G, B of ``colormap`` at ``level``, ``outside`` (a colour, or an
+    (H, W, 3) picture) where not ``valid``."""
     if COLORMAPS[colormap] is None:
-        rgb = np.repeat(level[..., None], 3, axis=-1)
+        rgb = cv2.cvtColor(level, cv2.COLOR_GRAY2RGB)
     else:
-        rgb = cv2.applyColorMap(level, COLORMAPS[colormap])[..., ::-1]
-    return np.where(valid[..., None], rgb, np.asarray(invalid_color, np.uint8)).astype(np.uint8)
+        rgb = cv2.cvtColor(cv2.applyColorMap(level, COLORMAPS[colormap]), cv2.COLOR_BGR2RGB)
+    invalid = ~valid
+    if isinstance(outside, np.ndarray):
+        rgb[invalid] = outside[invalid]
+    else:
+        rgb[invalid] = np.asarray(outside, np.uint8)
+    return rgb
 
 
 def depth_range(*depths: np.ndarray, percentiles: tuple[float, float] = (2.0, 98.0),
                 fallback: tuple[float, float] = (0.0, 1.0)) -> tuple[float, float]:
     """A colour range shared by several depth maps: the given percentiles of their valid pixels
     (> 0 and finite) pooled; ``fallback`` when there are none."""
-    values = np.concatenate([np.asarray(d, np.float64).reshape(-1) for d in depths])
+    values = np.concatenate([np.asarray(d, np.float32).reshape(-1) for d in depths])
     values = values[np.isfinite(values) & (values > 0)]
     if values.size == 0:
         return fallback
-    lo, hi = (float(v) for v in np.percentile(values, percentiles))
+    # float32 values, float64 interpolation between them: half the time of float64 values
+    lo, hi = (float(v) for v in np.percentile(values, percentiles).astype(np.float64))
     if hi <= lo:  # one value (a flat wall): widen by 10 % each side (values are > 0)
         return 0.9 * lo, 1.1 * hi
     return lo, hi
@@ -113,7 +133,7 @@ def colorize_values(values: np.ndarray, valid: np.ndarray, vmin: float, vmax: fl
     Pixels outside ``valid`` show ``background`` (an (H, W, 3) uint8 picture, e.g. the RGB,
     dimmed to a third and greyed so the colours stand out) or else ``invalid_color``.
     """
-    values = np.asarray(values, np.float64)
+    values = np.asarray(values, np.float32)
     valid = np.asarray(valid, bool)
     if values.ndim != 2 or valid.shape != values.shape:
         raise ValueError(f"colorize_values: values and valid must be (H, W) of one shape, got "
@@ -124,18 +144,15 @@ def colorize_values(values: np.ndarray, valid: np.ndarray, vmin: float, vmax: fl
     if not (np.isfinite(vmin) and np.isfinite(vmax) and vmax > vmin):
         raise ValueError(f"colorize_values: range [{vmin}, {vmax}]: expected finite vmin < vmax")
     valid = valid & np.isfinite(values)
-    level = np.clip((np.where(valid, values, vmin) - vmin) / (vmax - vmin), 0.0, 1.0)
-    rgb = cv2.applyColorMap(np.round(level * 255).astype(np.uint8), COLORMAPS[colormap])[..., ::-1]
-    if background is None:
-        outside = np.broadcast_to(np.asarray(invalid_color, np.uint8), rgb.shape)
-    else:
+    outside: np.ndarray | tuple[int, int, int] = invalid_color
+    if background is not None:
         background = np.asarray(background)
-        if background.shape != rgb.shape or background.dtype != np.uint8:
-            raise ValueError(f"colorize_values: background must be {rgb.shape} uint8, got "
-                             f"{background.shape} {background.dtype}")
+        if background.shape != (*values.shape, 3) or background.dtype != np.uint8:
+            raise ValueError(f"colorize_values: background must be {(*values.shape, 3)} uint8, "
+                             f"got {background.shape} {background.dtype}")
         grey = background.astype(np.float32).mean(axis=-1, keepdims=True) / 3
         outside = np.repeat(np.round(grey).astype(np.uint8), 3, axis=-1)
-    return np.where(valid[..., None], rgb, outside).astype(np.uint8)
+    return _colour_levels(_levels(values, valid, vmin, vmax), valid, colormap, outside)
 
 
 def add_title(image: np.ndarray, text: str, height: int = TITLE_HEIGHT) -> np.ndarray:
@@ -277,7 +294,8 @@ def colour_bar(width: int, vmin: float, vmax: float, colormap: str, labels: Sequ
 def preview_figure(rgb: np.ndarray, raw: np.ndarray, completed: np.ndarray,
                    depth_range: tuple[float, float] | None = None, *,
                    diff_max: float | None = None, colormap: str = "turbo",
-                   hole_color: tuple[int, int, int] = HOLE_COLOR) -> tuple[np.ndarray, dict]:
+                   hole_color: tuple[int, int, int] = HOLE_COLOR,
+                   panel_width: int | None = None) -> tuple[np.ndarray, dict]:
     """The predict preview: titled panels RGB | raw depth | completed depth | |completed - raw|
     (where raw is valid), a colour bar in metres under the two depth panels (one shared
     range) and one under the difference panel.
@@ -290,17 +308,24 @@ def preview_figure(rgb: np.ndarray, raw: np.ndarray, completed: np.ndarray,
     panel. Returns the picture ((H, W) panels plus a title band above and colour bars below,
     uint8 R, G, B) and its metadata: depth_range, depth_labels, diff_range, diff_labels,
     hole_color and the colour bars' pixel boxes (``depth_bar``, ``diff_bar``: (y0, y1, x0,
-    x1) rows and columns of the bar, end exclusive).
+    x1) rows and columns of the bar, end exclusive). ``panel_width``: frames wider than it
+    are shown at that width (RGB and completed depth area-averaged, raw depth by nearest
+    pixel, so that holes stay holes); None: the frame's width.
     """
     rgb = np.asarray(rgb)
     if rgb.dtype != np.uint8:
         rgb = np.round(np.clip(np.asarray(rgb, np.float32), 0.0, 1.0) * 255).astype(np.uint8)
-    raw = np.asarray(raw, np.float64)
-    completed = np.asarray(completed, np.float64)
+    raw = np.asarray(raw, np.float32)
+    completed = np.asarray(completed, np.float32)
     if rgb.ndim != 3 or rgb.shape[-1] != 3 or raw.shape != rgb.shape[:2] or \
             completed.shape != raw.shape:
         raise ValueError(f"preview_figure: expected rgb (H, W, 3), raw and completed (H, W) of "
                          f"one size; got {rgb.shape}, {raw.shape}, {completed.shape}")
+    if panel_width is not None and 0 < int(panel_width) < raw.shape[1]:
+        size = (int(panel_width), max(1, round(raw.shape[0] * int(panel_width) / raw.shape[1])))
+        rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+        raw = cv2.resize(raw, size, interpolation=cv2.INTER_NEAREST)
+        completed = cv2.resize(completed, size, interpolation=cv2.INTER_AREA)
     if depth_range is None:
         depth_range = rounded_range(*_percentile_range(raw, completed))
     lo, hi = (float(v) for v in depth_range)

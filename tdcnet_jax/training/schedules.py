@@ -19,9 +19,11 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
+import jax.numpy as jnp
 import optax
 
 from tdcnet_jax.errors import UserError
+from tdcnet_jax.training import finetune
 
 BETA_MODES = ("adaptive", "fixed")
 
@@ -90,11 +92,12 @@ class LossRatioScheduler:
 
 
 def lr_schedule(lr: float, milestones: Sequence[int], gamma: float,
-                steps_per_epoch: int) -> optax.Schedule:
+                steps_per_epoch: int, warmup_steps: int = 0) -> optax.Schedule:
     """PyTorch MultiStepLR stepped per epoch, as a function of the optimizer step.
 
     Optimizer step s belongs to 0-based epoch e = s // steps_per_epoch and gets
-    lr * gamma ** (number of milestones <= e).
+    lr * gamma ** (number of milestones <= e), times min(1, (s + 1) / warmup_steps) with a
+    linear warm-up (``warmup_steps`` > 0: the first update gets lr / warmup_steps).
     """
     if steps_per_epoch < 1:
         raise UserError(f"schedules: steps_per_epoch must be >= 1, got {steps_per_epoch}")
@@ -102,10 +105,19 @@ def lr_schedule(lr: float, milestones: Sequence[int], gamma: float,
     for m in milestones:
         step = int(m) * steps_per_epoch
         boundaries[step] = boundaries.get(step, 1.0) * gamma
-    return optax.piecewise_constant_schedule(lr, boundaries)
+    steps = optax.piecewise_constant_schedule(lr, boundaries)
+    warmup = int(warmup_steps)
+    if warmup <= 0:
+        return steps
+
+    def schedule(step):
+        return steps(step) * jnp.minimum(1.0, (step + 1) / warmup)
+
+    return schedule
 
 
-def create_optimizer(optim_config: Any, steps_per_epoch: int
+def create_optimizer(optim_config: Any, steps_per_epoch: int,
+                     trainable: Sequence[str] | None = None
                      ) -> tuple[optax.GradientTransformation, optax.Schedule]:
     """AdamW as PyTorch runs it, with the step-decay lr schedule.
 
@@ -113,10 +125,14 @@ def create_optimizer(optim_config: Any, steps_per_epoch: int
     PyTorch AdamW: p <- p - lr * (m_hat / (sqrt(v_hat) + eps) + wd * p), decay on every
     parameter (no mask), eps outside the square root. optax.adamw matches it once weight_decay
     is set explicitly (optax's own default is 1e-4, PyTorch's 0.01).
+    ``optim_config.warmup_steps`` (absent: 0) warms the lr up linearly. ``trainable``: the
+    top-level parameter scopes updated (``finetune.partial_optimizer``); None: all.
     Returns (tx, schedule); schedule(step) is the lr applied at optimizer step ``step``.
     """
     schedule = lr_schedule(optim_config.lr, optim_config.lr_milestones, optim_config.lr_gamma,
-                           steps_per_epoch)
+                           steps_per_epoch, int(optim_config.get("warmup_steps", 0)))
     tx = optax.adamw(learning_rate=schedule, b1=optim_config.b1, b2=optim_config.b2,
                      eps=optim_config.eps, eps_root=0.0, weight_decay=optim_config.weight_decay)
+    if trainable is not None:
+        tx = finetune.partial_optimizer(tx, trainable)
     return tx, schedule

@@ -16,6 +16,7 @@ before the losses, so the surface normals and both loss terms are float32 too.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -30,6 +31,7 @@ from flax.training import train_state
 
 from tdcnet_jax.objective import losses
 from tdcnet_jax.runtime import compiler_options, host_memory, sharding
+from tdcnet_jax.training import finetune
 
 Batch = Mapping[str, jax.Array]
 
@@ -93,15 +95,22 @@ def train_state_from_variables(model: nn.Module, tx: optax.GradientTransformatio
 
 
 def loss_fn(params: Any, batch_stats: Any, batch: Batch, beta: jax.Array, rng: jax.Array, *,
-            apply_fn: Callable, loss_config: Any):
+            apply_fn: Callable, loss_config: Any, batch_norm: str = "update"):
     """The training objective of one batch, differentiable in ``params``.
 
     Forward in train mode (BatchNorm on batch statistics, drop path on ``rng``), then
-    ``losses.total_loss``. Returns (loss, (parts, new_batch_stats)).
+    ``losses.total_loss``. ``batch_norm="frozen"``: the BatchNorms normalize with their running
+    statistics and keep them (``finetune.frozen_batch_norm``). Returns
+    (loss, (parts, new_batch_stats)).
     """
     variables = {"params": params, "batch_stats": batch_stats}
-    pred, updates = apply_fn(variables, batch["rgb"], batch["depth"], train=True,
-                             mutable=["batch_stats"], rngs={"dropout": rng})
+    if batch_norm not in finetune.BATCH_NORM_MODES:
+        raise ValueError(f"batch_norm must be one of {finetune.BATCH_NORM_MODES}, "
+                         f"got {batch_norm!r}")
+    frozen = finetune.frozen_batch_norm() if batch_norm == "frozen" else contextlib.nullcontext()
+    with frozen:
+        pred, updates = apply_fn(variables, batch["rgb"], batch["depth"], train=True,
+                                 mutable=["batch_stats"], rngs={"dropout": rng})
     # Losses and normals in float32 whatever the model's compute dtype.
     loss, parts = losses.total_loss(pred.astype(jnp.float32), batch, beta, loss_config)
     return loss, (parts, updates.get("batch_stats", batch_stats))
@@ -125,8 +134,8 @@ def _select(keep_new: jax.Array, new: Any, old: Any) -> Any:
     return jax.tree.map(lambda a, b: jnp.where(keep_new, a, b), new, old)
 
 
-def train_step(state: TrainState, batch: Batch, beta: jax.Array, *,
-               loss_config: Any) -> tuple[TrainState, dict[str, jax.Array]]:
+def train_step(state: TrainState, batch: Batch, beta: jax.Array, *, loss_config: Any,
+               batch_norm: str = "update") -> tuple[TrainState, dict[str, jax.Array]]:
     """One AdamW step on one batch. Pure; jit it with ``make_train_step``.
 
     beta: float32 scalar, the smooth-loss weight (traced, so new values never recompile).
@@ -139,7 +148,7 @@ def train_step(state: TrainState, batch: Batch, beta: jax.Array, *,
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
     (loss, (parts, new_batch_stats)), grads = grad_fn(
         state.params, state.batch_stats, batch, beta, step_rng, apply_fn=state.apply_fn,
-        loss_config=loss_config)
+        loss_config=loss_config, batch_norm=batch_norm)
     # Gradients in the parameters' dtype (float32), so the update never runs in bf16.
     grads = jax.tree.map(lambda g, p: g.astype(p.dtype), grads, state.params)
     grad_norm = optax.tree.norm(grads)
@@ -179,8 +188,11 @@ def memory_optimized_schedule(config: Any) -> bool:
 def make_train_step(loss_config: Any, *, mesh: jax.sharding.Mesh | None = None,
                     donate: bool = True,
                     xla_options: Mapping[str, Any] | None = None,
-                    memory_optimized_schedule: bool = True) -> Callable:
+                    memory_optimized_schedule: bool = True,
+                    batch_norm: str = "update") -> Callable:
     """``train_step(state, batch, beta) -> (state, metrics)`` jitted, the state donated.
+
+    ``batch_norm``: "update" or "frozen" (``loss_fn``; ``config.finetune.batch_norm``).
 
     ``xla_options``: compiler options, default ``compiler_options.for_mesh(mesh,
     memory_optimized=memory_optimized_schedule)`` ({} keeps XLA's defaults; the trainer passes
@@ -189,7 +201,7 @@ def make_train_step(loss_config: Any, *, mesh: jax.sharding.Mesh | None = None,
     the underlying ``jax.jit`` object (for ``lower``, cost analysis, or ``_cache_size()`` to
     count compilations).
     """
-    step = functools.partial(train_step, loss_config=loss_config)
+    step = functools.partial(train_step, loss_config=loss_config, batch_norm=batch_norm)
     kwargs: dict[str, Any] = {"donate_argnums": (0,) if donate else ()}
     if xla_options is None:
         xla_options = compiler_options.for_mesh(mesh,

@@ -48,9 +48,9 @@ import numpy as np
 from tdcnet_jax import checkpoints, evaluation
 from tdcnet_jax.data import pipeline, prepare, sources
 from tdcnet_jax.errors import UserError
-from tdcnet_jax.models import create_model
+from tdcnet_jax.models import abstract_variables, create_model
 from tdcnet_jax.runtime import progress, sharding
-from tdcnet_jax.training import schedules, steps, warm_start
+from tdcnet_jax.training import finetune, schedules, steps, warm_start
 
 
 class MetricWriter:
@@ -166,7 +166,19 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
             if init_from:  # the step-0 comparison needs validation frames
                 raise UserError(f"init_from: {e}") from None
             raise
-    tx, lr_fn = schedules.create_optimizer(config.optim, steps_per_epoch)
+    choices = config.get("finetune") or {}
+    trainable_spec = str(choices.get("trainable", "all"))
+    trainable = None
+    if trainable_spec != "all":
+        trainable = finetune.trainable_scopes(trainable_spec, abstract_variables(model)["params"])
+        print(f"finetune.trainable {trainable_spec!r}: the optimizer updates "
+              f"{', '.join(trainable)} only", flush=True)
+    batch_norm = str(choices.get("batch_norm", "update"))
+    beta_mode = str(choices.get("beta", "restart"))
+    if beta_mode == "continue" and not init_from:
+        raise UserError("finetune.beta='continue' continues the init_from run's beta: set "
+                        "--config.init_from, or finetune.beta='restart'")
+    tx, lr_fn = schedules.create_optimizer(config.optim, steps_per_epoch, trainable)
     scheduler = schedules.LossRatioScheduler.from_config(config.loss)
     host = _initial_host_state()
     ckpt = checkpoints.TrainCheckpointManager(workdir / "checkpoints",
@@ -181,6 +193,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
             strict=bool(config.get("init_from_strict", True)), lr_fn=lr_fn, mesh=mesh)
         for line in report.lines():
             print(line, flush=True)
+        start = finetune.source_beta(beta_mode, checkpoints.load_host_state(report.source),
+                                     _stored_config(report.source), config.loss,
+                                     str(report.source))
+        scheduler.reduced = start.reduced  # saved with step 0, so a resume keeps it
+        print(f"finetune.beta {beta_mode!r}: {start.why}", flush=True)
         if validation is None and not config.select_on_test:
             print("init_from without a validation slice (data.val_fraction=0): the fine-tuned "
                   "steps are not compared with the init_from weights and the latest step is "
@@ -202,7 +219,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
 
     train_step = steps.make_train_step(
         config.loss, mesh=mesh,
-        memory_optimized_schedule=steps.memory_optimized_schedule(config))
+        memory_optimized_schedule=steps.memory_optimized_schedule(config),
+        batch_norm=batch_norm)
     writer = MetricWriter(workdir)
     step = int(jax.device_get(state.step)) + int(jax.device_get(state.skipped_steps))
     if step != train_loader.next_batch:
@@ -312,6 +330,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     ckpt.close()
     summary["results"] = results
     return summary
+
+
+def _stored_config(directory: pathlib.Path) -> dict | None:
+    try:
+        return checkpoints.load_config(directory)
+    except (checkpoints.CheckpointError, OSError, ValueError):
+        return None
 
 
 PREVIEW_TAG = "val/preview"  # TensorBoard: raw | completed | |completed - raw| per epoch
