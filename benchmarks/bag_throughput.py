@@ -14,9 +14,11 @@ completes and writes one batch after the other, 2 is what predict uses) and of t
 alone on the same frames (the difference is bag reading, decoding, resizing and writing), with
 the load average. The folder rows run the predict command itself (``tdcnet_jax.commands.predict
 .main``, its ``PIPELINE_DEPTH`` set to each depth) on the frames written as 8-bit colour and
-16-bit millimetre PNGs: the frames per second of one more frame, (N - 1) / (time of N frames -
-time of 1 frame), so that loading and compiling are not counted. The last line is the JSON line of
-``tdcnet_jax.runtime.benchmarking.emit`` (benchmark ``bag_throughput``) with these figures.
+16-bit millimetre PNGs (the preview at its default width, the model's input width, and once
+at the frames' own width, ``--preview_width 0``): the frames per second of one more frame,
+(N - 1) / (time of N frames - time of 1 frame), so that loading and compiling are not counted.
+The last line is the JSON line of ``tdcnet_jax.runtime.benchmarking.emit`` (benchmark
+``bag_throughput``) with these figures.
 """
 
 from __future__ import annotations
@@ -140,6 +142,10 @@ def main() -> None:
         for depth in args.pipeline_depths:
             folder_fps[depth] = folder_throughput(ckpt, folder, tmp / f"folder_out{depth}",
                                                   depth, args.batch_size)
+        # the preview at the frames' own width (--preview_width 0), at the deepest pipeline
+        deepest = max(args.pipeline_depths)
+        full_preview_fps = folder_throughput(ckpt, folder, tmp / "folder_out_full", deepest,
+                                             args.batch_size, ["--preview_width", "0"])
     print(f"load average {os.getloadavg()}; {args.model} model at {image_size[1]}x"
           f"{image_size[0]}, frames {hw[1]}x{hw[0]}, ROS {args.ros}, batch {args.batch_size}")
     print(f"model calls alone: {model_fps:.2f} frames/s")
@@ -147,10 +153,14 @@ def main() -> None:
         print(f"pipeline_depth {depth}: bag {bag_fps[depth]:.2f} frames/s "
               f"({100 * bag_fps[depth] / model_fps:.0f} % of the model calls), folder "
               f"{folder_fps[depth]:.2f} frames/s ({100 * folder_fps[depth] / model_fps:.0f} %)")
+    print(f"pipeline_depth {deepest}, folder with --preview_width 0 (preview panels at the "
+          f"frames' {hw[1]} px): {full_preview_fps:.2f} frames/s "
+          f"({100 * full_preview_fps / model_fps:.0f} %)")
     benchmarking.emit("bag_throughput", {
         "model": args.model, "model_size": list(image_size), "frame_size": list(hw),
         "ros": args.ros, "batch_size": args.batch_size, "frames": len(frames),
         "bag_frames_per_s": bag_fps, "folder_frames_per_s": folder_fps,
+        "folder_full_preview_frames_per_s": full_preview_fps,
         "model_frames_per_s": model_fps})
 
 
@@ -167,8 +177,9 @@ def write_folder(root: pathlib.Path, frames) -> pathlib.Path:
 
 
 def folder_throughput(ckpt, folder: pathlib.Path, out: pathlib.Path, depth: int,
-                      batch_size: int) -> float:
-    """Frames per second of one more frame through the predict command at ``depth``."""
+                      batch_size: int, flags: list[str] | None = None) -> float:
+    """Frames per second of one more frame through the predict command at ``depth`` (with
+    the extra command-line ``flags``)."""
     import contextlib  # noqa: PLC0415
     import io  # noqa: PLC0415
     import shutil  # noqa: PLC0415
@@ -185,7 +196,7 @@ def folder_throughput(ckpt, folder: pathlib.Path, out: pathlib.Path, depth: int,
         dst = out / name
         argv = ["--ckpt", str(ckpt), "--rgb", str(src / "rgb"), "--depth", str(src / "depth"),
                 "--out", str(dst), "--depth_scale", "0.001", "--batch_size", str(batch_size),
-                "--compile_cache", str(out.parent / "jax_cache")]
+                "--compile_cache", str(out.parent / "jax_cache"), *(flags or [])]
         start = time.perf_counter()
         with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
             status = predict_command.main(argv)

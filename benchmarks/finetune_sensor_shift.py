@@ -64,6 +64,9 @@ CHOICES = {
     "beta_continue": {"finetune.beta": "continue"},
     "lr_x3": {"optim.lr": "x3"},
     "lr_div3": {"optim.lr": "/3"},
+    # the two best single changes together, and with a warm-up
+    "frozen_lr_div3": {"finetune.batch_norm": "frozen", "optim.lr": "/3"},
+    "frozen_warmup_10": {"finetune.batch_norm": "frozen", "optim.warmup_steps": 10},
 }
 SENSORS = {s.name.lower(): s for s in ss.SENSORS}
 
@@ -319,7 +322,8 @@ def choices_table(args, out: pathlib.Path, ft_cfg) -> dict:
     from tdcnet_jax import evaluation  # noqa: PLC0415
 
     n = args.choice_frames
-    table = {}
+    path = out / f"choices_n{n or 'all'}.json"
+    table = json.loads(path.read_text()) if path.is_file() else {}  # earlier variants kept
     for name in args.choices:
         cfg = ft_cfg.copy_and_resolve_references()
         if n:
@@ -336,7 +340,7 @@ def choices_table(args, out: pathlib.Path, ft_cfg) -> dict:
                        selection.get("init_val_rmse")}
         print(f"choices: {name:22s} test RMSE {table[name]['test_rmse']:.4f}  kept step "
               f"{table[name]['step']}", flush=True)
-    (out / f"choices_n{n or 'all'}.json").write_text(json.dumps(table, indent=2))
+    path.write_text(json.dumps(table, indent=2))
     return table
 
 

@@ -337,12 +337,35 @@ def test_cli_folders_a_bad_read_ends_with_one_line(ckpt, folders, tmp_path, monk
 
     monkeypatch.setattr(frame_files, "load_frame", load_frame)
     monkeypatch.setattr(predict_command, "PIPELINE_DEPTH", 2)
+    # frames past the check pass's memory budget are read again when their turn comes
+    monkeypatch.setattr(predict_command, "CHECKED_FRAMES_BYTES", 0)
     out = tmp_path / "out"
     assert predict_command.main(_folders_argv(ckpt, folders, out)) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert [line for line in err if line.startswith("error:")] == [
         f"error: {folders / 'depth' / 'c.png'}: unreadable depth image"]
     assert sorted(p.name for p in out.iterdir()) == WHOLE_AB
+
+
+def test_cli_folders_read_each_frame_once_within_the_budget(ckpt, folders, tmp_path,
+                                                            monkeypatch):
+    real, seen = frame_files.load_frame, []
+
+    def load_frame(job, *args):
+        seen.append(job.rgb.stem)
+        return real(job, *args)
+
+    monkeypatch.setattr(frame_files, "load_frame", load_frame)
+    outs = {}
+    for budget in (0, 1 << 29):
+        monkeypatch.setattr(predict_command, "CHECKED_FRAMES_BYTES", budget)
+        seen.clear()
+        outs[budget] = tmp_path / f"out{budget}"
+        assert predict_command.main(_folders_argv(ckpt, folders, outs[budget])) == 0
+        stems = sorted(set(seen))
+        assert sorted(seen) == sorted(stems * (2 if budget == 0 else 1))
+    for path in sorted(outs[0].iterdir()):  # the same files, byte for byte
+        assert path.read_bytes() == (outs[1 << 29] / path.name).read_bytes(), path.name
 
 
 @pytest.mark.parametrize("ros1", [False, True], ids=["ros2", "ros1"])

@@ -101,6 +101,7 @@ PRECISIONS: tuple[str, ...] = get_args(Precision)
 PLY_UPSAMPLINGS: tuple[str, ...] = get_args(PlyUpsampling)
 OUT_ENCODINGS: tuple[str, ...] = get_args(OutEncoding)
 PIPELINE_DEPTH = 2  # batches read ahead of the model and written behind it (0: one at a time)
+CHECKED_FRAMES_BYTES = 1 << 29  # frames the check pass keeps for the run, instead of re-reading
 
 
 # ---- the options
@@ -302,9 +303,8 @@ def _metres_range(flag: str, text: str | None, *,
 # ---- the checks before any work: the backend, the frames to read, every output
 
 def check_backend(backend: Backend, ckpt: str, precision: Precision | None = None) -> None:
-    """What --backend needs, before any input is read or output written: openvino (or
-    onnxruntime) installed and --ckpt an exported model; jax: --ckpt not an .onnx file (a
-    folder may hold both)."""
+    """What --backend needs, before any input is read: its runtime installed and --ckpt an
+    exported model; jax: --ckpt not an .onnx file (a folder may hold both)."""
     exported = _exported_file(ckpt, precision)
     if backend == "jax":
         if exported is not None and not pathlib.Path(ckpt).is_dir():
@@ -330,15 +330,13 @@ def check_backend(backend: Backend, ckpt: str, precision: Precision | None = Non
 
 
 def _exported_file(ckpt: str, precision: Precision | None = None) -> pathlib.Path | None:
-    """The exported model ``ckpt`` names (the .onnx file or OpenVINO .xml, or a folder's
-    model.onnx, model_int8.xml for int8), or None."""
+    """The .onnx / OpenVINO .xml file ``ckpt`` names (or its folder holds), or None."""
     file = exported_file(ckpt, precision)
     return file if file.is_file() and file.suffix.lower() in (".onnx", ".xml") else None
 
 
 def check_bag_output(src: pathlib.Path, dst: pathlib.Path) -> None:
-    """The output bag: new, of the input's kind, in an existing folder (``ros_bags``), that
-    folder writable (a real write, before the model runs)."""
+    """The output bag: new, of the input's kind, in a folder proven writable by a real write."""
     from tdcnet_jax.predict import ros_bags  # noqa: PLC0415 (the [ros] extra, --bag only)
 
     ros_bags.check_output(src, dst)
@@ -394,10 +392,7 @@ def run(options: PredictOptions) -> None:
     cache = None
     if options.backend == "jax":
         cache = compile_cache.enable(compile_cache.resolve_dir(options.compile_cache))
-    if options.bag is not None:
-        run_bag(options, cache)
-    else:
-        run_frames(options, cache)
+    (run_bag if options.bag is not None else run_frames)(options, cache)
 
 
 def run_frames(options: PredictOptions, cache: pathlib.Path | None) -> None:
@@ -417,9 +412,11 @@ def run_frames(options: PredictOptions, cache: pathlib.Path | None) -> None:
     jobs = frame_files.plan_jobs(options.rgb, options.depth, options.out, options.mask)
     frame_files.check_outputs(jobs, cam is not None)
     ks: dict[tuple[int, int], np.ndarray] = {}  # K at each frame size
-    notes = []
-    for job in jobs:  # every frame is read and checked before anything is written
-        frame, _ = frame_files.load_frame(job, scales, depth_range, options.color_order)
+    notes, checked, kept_bytes = [], {}, 0
+    for i, job in enumerate(jobs):  # every frame is read and checked before anything is written
+        frame, source = frame_files.load_frame(job, scales, depth_range, options.color_order)
+        if kept_bytes + frame.nbytes <= CHECKED_FRAMES_BYTES:  # read once, not twice
+            checked[i], kept_bytes = (frame, source), kept_bytes + frame.nbytes
         if cam is not None and frame.hw not in ks:
             ks[frame.hw], note = fit_intrinsics(cam, frame.hw, str(job.rgb))
             notes += [note] if note else []
@@ -436,9 +433,11 @@ def run_frames(options: PredictOptions, cache: pathlib.Path | None) -> None:
     panel_width = (completer.image_size[1] if options.preview_width is None
                    else options.preview_width)
 
-    def read(chunk: list[frame_files.Job]) -> tuple[list, list[tuple[Frame, str]]]:
-        return chunk, [frame_files.load_frame(job, scales, depth_range, options.color_order)
-                       for job in chunk]
+    def read(chunk: list[tuple[int, frame_files.Job]]) -> tuple[list, list[tuple[Frame, str]]]:
+        return [job for _, job in chunk], [
+            checked.pop(i, None) or frame_files.load_frame(job, scales, depth_range,
+                                                           options.color_order)
+            for i, job in chunk]
 
     def compute(read_: tuple[list, list[tuple[Frame, str]]]) -> tuple[list, list, list]:
         chunk, loaded = read_
@@ -464,7 +463,8 @@ def run_frames(options: PredictOptions, cache: pathlib.Path | None) -> None:
     with progress.bar(total=len(jobs), desc="predict", unit="frame",
                       quiet=True if len(jobs) == 1 else None) as bar:
         # the next batch is read and the last one written while the model runs
-        pipelined([jobs[i:i + batch_size] for i in range(0, len(jobs), batch_size)],
+        numbered = list(enumerate(jobs))
+        pipelined([numbered[i:i + batch_size] for i in range(0, len(jobs), batch_size)],
                   read, compute, write, depth=PIPELINE_DEPTH)
 
 

@@ -70,6 +70,11 @@ class Frame:
     def hw(self) -> tuple[int, int]:
         return self.depth.shape
 
+    @property
+    def nbytes(self) -> int:
+        return self.rgb.nbytes + self.depth.nbytes + (0 if self.mask is None else
+                                                      self.mask.nbytes)
+
 
 # ------------------------------------------------------------------------------ validation
 
