@@ -2,7 +2,7 @@
 second through a ROS bag and through a folder of PNG frames, one at a time and pipelined.
 
     python benchmarks/bag_throughput.py [--frames 24] [--hw 480,640] [--model official|narrow]
-        [--ros 2] [--batch_size 1] [--pipeline_depths 0 2]
+        [--ros 2] [--batch_size 1] [--pipeline_depths 0 2] [--rounds 3]
 
 Writes a ROS bag (``--ros 2``: a ROS 2 folder, ``1``: a ROS 1 .bag) of rendered synthetic
 frames at ``--hw`` (bgr8 colour, 16UC1 depth aligned to it, camera info, 30 Hz), then completes
@@ -17,6 +17,8 @@ the load average. The folder rows run the predict command itself (``tdcnet_jax.c
 16-bit millimetre PNGs (the preview at its default width, the model's input width, and once
 at the frames' own width, ``--preview_width 0``): the frames per second of one more frame,
 (N - 1) / (time of N frames - time of 1 frame), so that loading and compiling are not counted.
+Every row is measured once per ``--rounds`` round and the medians printed, each ratio the median
+of its rounds' ratios.
 The last line is the JSON line of ``tdcnet_jax.runtime.benchmarking.emit`` (benchmark
 ``bag_throughput``) with these figures.
 """
@@ -100,6 +102,7 @@ def main() -> None:
     parser.add_argument("--ros", type=int, default=2, choices=[1, 2])
     parser.add_argument("--batch_size", type=int, default=1)
     parser.add_argument("--pipeline_depths", type=int, nargs="+", default=[0, 2])
+    parser.add_argument("--rounds", type=int, default=3)
     args = parser.parse_args()
     host_memory.retain_freed_memory()
     hw = tuple(int(v) for v in args.hw.split(","))
@@ -126,42 +129,59 @@ def main() -> None:
                              batch_size=args.batch_size)
 
         complete([metres[0][0]] * args.batch_size, [metres[0][1]] * args.batch_size)  # compile
-        start = time.perf_counter()
-        for i in range(0, len(metres), args.batch_size):
-            chunk = metres[i:i + args.batch_size]
-            complete([m[0] for m in chunk], [m[1] for m in chunk])
-        model_s = time.perf_counter() - start
-        model_fps = len(metres) / model_s
-        bag_fps, folder_fps = {}, {}
-        for depth in args.pipeline_depths:
-            dst = tmp / (f"out{depth}.bag" if args.ros == 1 else f"out{depth}")
-            summary = ros_bags.complete_bag(complete, src, dst, batch_size=args.batch_size,
-                                            log=lambda s: None, pipeline_depth=depth)
-            bag_fps[depth] = summary.frames_per_second
         folder = write_folder(tmp / "frames", frames)
-        for depth in args.pipeline_depths:
-            folder_fps[depth] = folder_throughput(ckpt, folder, tmp / f"folder_out{depth}",
-                                                  depth, args.batch_size)
-        # the preview at the frames' own width (--preview_width 0), at the deepest pipeline
         deepest = max(args.pipeline_depths)
-        full_preview_fps = folder_throughput(ckpt, folder, tmp / "folder_out_full", deepest,
-                                             args.batch_size, ["--preview_width", "0"])
+        rounds = []
+        for r in range(args.rounds):  # each row once per round: a slow spell hits one round
+            row = {"model": model_throughput(complete, metres, args.batch_size)}
+            for depth in args.pipeline_depths:
+                dst = tmp / (f"out{r}_{depth}.bag" if args.ros == 1 else f"out{r}_{depth}")
+                row[f"bag_{depth}"] = ros_bags.complete_bag(
+                    complete, src, dst, batch_size=args.batch_size, log=lambda s: None,
+                    pipeline_depth=depth).frames_per_second
+            for depth in args.pipeline_depths:
+                row[f"folder_{depth}"] = folder_throughput(
+                    ckpt, folder, tmp / f"folder_out{r}_{depth}", depth, args.batch_size)
+            # the preview at the frames' own width (--preview_width 0), deepest pipeline
+            row["folder_full_preview"] = folder_throughput(
+                ckpt, folder, tmp / f"folder_out{r}_full", deepest, args.batch_size,
+                ["--preview_width", "0"])
+            rounds.append(row)
+            print(f"round {r}: " + ", ".join(
+                f"{k} {v:.2f}" + ("" if k == "model" else f" ({100 * v / row['model']:.0f} %)")
+                for k, v in row.items()) + " frames/s", flush=True)
+    median = {k: float(np.median([row[k] for row in rounds])) for k in rounds[0]}
+    ratio = {k: float(np.median([row[k] / row["model"] for row in rounds])) for k in rounds[0]}
     print(f"load average {os.getloadavg()}; {args.model} model at {image_size[1]}x"
-          f"{image_size[0]}, frames {hw[1]}x{hw[0]}, ROS {args.ros}, batch {args.batch_size}")
-    print(f"model calls alone: {model_fps:.2f} frames/s")
+          f"{image_size[0]}, frames {hw[1]}x{hw[0]}, ROS {args.ros}, batch {args.batch_size}, "
+          f"medians of {args.rounds} rounds (the ratio: the median of each round's ratio)")
+    print(f"model calls alone: {median['model']:.2f} frames/s")
     for depth in args.pipeline_depths:
-        print(f"pipeline_depth {depth}: bag {bag_fps[depth]:.2f} frames/s "
-              f"({100 * bag_fps[depth] / model_fps:.0f} % of the model calls), folder "
-              f"{folder_fps[depth]:.2f} frames/s ({100 * folder_fps[depth] / model_fps:.0f} %)")
+        print(f"pipeline_depth {depth}: bag {median[f'bag_{depth}']:.2f} frames/s "
+              f"({100 * ratio[f'bag_{depth}']:.0f} % of the model calls), folder "
+              f"{median[f'folder_{depth}']:.2f} frames/s ({100 * ratio[f'folder_{depth}']:.0f} %)")
     print(f"pipeline_depth {deepest}, folder with --preview_width 0 (preview panels at the "
-          f"frames' {hw[1]} px): {full_preview_fps:.2f} frames/s "
-          f"({100 * full_preview_fps / model_fps:.0f} %)")
+          f"frames' {hw[1]} px): {median['folder_full_preview']:.2f} frames/s "
+          f"({100 * ratio['folder_full_preview']:.0f} %)")
+    model_fps = median["model"]
+    bag_fps = {d: median[f"bag_{d}"] for d in args.pipeline_depths}
+    folder_fps = {d: median[f"folder_{d}"] for d in args.pipeline_depths}
+    full_preview_fps = median["folder_full_preview"]
     benchmarking.emit("bag_throughput", {
         "model": args.model, "model_size": list(image_size), "frame_size": list(hw),
         "ros": args.ros, "batch_size": args.batch_size, "frames": len(frames),
         "bag_frames_per_s": bag_fps, "folder_frames_per_s": folder_fps,
         "folder_full_preview_frames_per_s": full_preview_fps,
-        "model_frames_per_s": model_fps})
+        "model_frames_per_s": model_fps, "ratios_to_model": ratio, "rounds": rounds})
+
+
+def model_throughput(complete, metres, batch_size: int) -> float:
+    """Frames per second of the model calls alone (preprocessing and upsampling included)."""
+    start = time.perf_counter()
+    for i in range(0, len(metres), batch_size):
+        chunk = metres[i:i + batch_size]
+        complete([m[0] for m in chunk], [m[1] for m in chunk])
+    return len(metres) / (time.perf_counter() - start)
 
 
 def write_folder(root: pathlib.Path, frames) -> pathlib.Path:

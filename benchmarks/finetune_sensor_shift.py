@@ -12,7 +12,8 @@ Stages (each resumable; ``--stage`` runs one):
   camera's holes and fine-tunes on a time-of-flight camera that sees through the glass.
 - ``pretrain``: the narrow model of configs/synthetic.py trained on the first set.
 - ``finetune``: that model fine-tuned on the small set (``init_from`` = the pre-training workdir,
-  lr ``--ft_lr``, ``--ft_epochs`` epochs).
+  configs/finetune.py's ``finetune`` choices and warm-up, lr ``--ft_lr`` (default its lr),
+  ``--ft_epochs`` epochs).
 - ``scratch``: the same model trained from fresh weights on the small set for the same steps
   (the recipe's lr).
 - ``report``: test RMSE etc. on the small set's test split of (a) the pre-trained model as is,
@@ -26,8 +27,8 @@ Stages (each resumable; ``--stage`` runs one):
 - ``curve`` (with ``--ft_frames 8 16 32 64``): (b) and (c) again on the first N frames of the
   small set's train split (``rgbd_folder:train[:N]``, the same recipe: its epochs, so N / batch
   steps per epoch), all scored on the same test split; the test RMSE against N of (a), (b), (c)
-  and both baselines is printed, written to ``OUT/curve.json`` and drawn in
-  ``OUT/finetune_frames.png``.
+  and both baselines is printed, written to ``OUT/curve{TAG}.json`` and drawn in
+  ``OUT/finetune_frames{TAG}.png`` (``--tag``).
 
 ``--ft_set KEY=VALUE`` (repeatable) sets config fields of every fine-tuning run, e.g.
 ``--ft_set finetune.batch_norm=frozen``.
@@ -47,8 +48,8 @@ import time
 
 import numpy as np
 
+from tdcnet_jax.configs import finetune as finetune_config
 from tdcnet_jax.configs import synthetic as synthetic_config
-from tdcnet_jax.data import layouts
 from tdcnet_jax.data.synthetic import scenes as sc
 from tdcnet_jax.data.synthetic import sensor as ss
 from tdcnet_jax.runtime import benchmarking
@@ -56,7 +57,8 @@ from tdcnet_jax.runtime import benchmarking
 RENDER_HW = (240, 320)
 # The choices stage's variants: config fields set on top of the recipe (and --ft_set).
 CHOICES = {
-    "recipe": {},
+    "recipe": {},  # configs/finetune.py's choices
+    "batch_norm_update": {"finetune.batch_norm": "update"},
     "batch_norm_frozen": {"finetune.batch_norm": "frozen"},
     "train_fusion_decoder": {"finetune.trainable": "fusion_decoder"},
     "train_decoder": {"finetune.trainable": "decoder"},
@@ -72,28 +74,11 @@ SENSORS = {s.name.lower(): s for s in ss.SENSORS}
 
 
 def write_sensor_set(root: pathlib.Path, sensor: ss.SensorModel, num_scenes: int, seed: int,
-                     min_transparent_pixels: int = 150, glass: str = "holes") -> int:
-    """``num_scenes`` scenes of seed ``seed`` seen by ``sensor`` only, reading ``glass`` over
-    the transparent objects, in the rgbd_folder layout (one view per scene; scenes with too
-    little glass in view are skipped)."""
+                     glass: str = "holes") -> int:
+    """``scenes.write_rgbd_folder`` at RENDER_HW, once (a folder with camera.json is kept)."""
     if (root / "camera.json").is_file():
         return sum(1 for _ in root.glob("*/rgb/*.png"))
-    gen = sc.GeneratorConfig(num_scenes=max(num_scenes, 2), seed=seed)
-    index = ss.SENSORS.index(sensor)
-    written = 0
-    for i in range(num_scenes):
-        scene, rigs, rngs = sc.scene_plan(gen, "train", i)
-        arrays = sc.view_arrays(scene, rigs[0], sensor, rngs[0][index], RENDER_HW, glass)
-        if int((arrays["mask"] > 0).sum()) < min_transparent_pixels:
-            continue
-        layouts.write_rgbd_folder_frame(root, f"scene{i:04d}", "0", rgb=arrays["rgb"],
-                                        depth=arrays["depth"], depth_gt=arrays["depth_gt"],
-                                        mask=arrays["mask"] > 0)
-        written += 1
-    layouts.write_rgbd_folder_camera(root, sc.render_intrinsics(sensor, RENDER_HW),
-                                     (RENDER_HW[1], RENDER_HW[0]), 1.0 / sensor.depth_scale,
-                                     sensor.name)
-    return written
+    return sc.write_rgbd_folder(root, sensor, num_scenes, seed, glass, RENDER_HW)
 
 
 def base_config(args, folder: pathlib.Path, tfds_dir: pathlib.Path):
@@ -126,6 +111,16 @@ def evaluate(ckpt: pathlib.Path, config, out: pathlib.Path) -> dict:
     return evaluation.read_results(ev.results_path)
 
 
+def the_recipe(config, args) -> None:
+    """A fine-tuning run's choices: configs/finetune.py's ``finetune`` group and lr warm-up,
+    ``--ft_lr``, then ``--ft_set``."""
+    recipe = finetune_config.get_config()
+    config.finetune = recipe.finetune.copy_and_resolve_references()
+    config.optim.warmup_steps = recipe.optim.warmup_steps
+    config.optim.lr = args.ft_lr
+    set_fields(config, args.ft_fields)
+
+
 def set_fields(config, fields) -> None:
     """``fields``: {dotted name: value}; an lr of "x3" or "/3" scales the config's."""
     for dotted, value in fields.items():
@@ -155,12 +150,13 @@ def main() -> None:
     parser.add_argument("--ft_scenes", type=int, default=40)
     parser.add_argument("--pre_epochs", type=int, default=16)
     parser.add_argument("--ft_epochs", type=int, default=10)
-    parser.add_argument("--ft_lr", type=float, default=1e-4)
+    parser.add_argument("--ft_lr", type=float, default=finetune_config.get_config().optim.lr)
     parser.add_argument("--batch_size", type=int, default=8)
     parser.add_argument("--ft_beta", type=float, default=None,
                         help="fine-tune with this fixed smooth-loss weight (beta_mode=fixed) "
                              "instead of restarting the loss-ratio rule at alpha")
-    parser.add_argument("--tag", default="", help="suffix of the fine-tuning workdir")
+    parser.add_argument("--tag", default="", help="suffix of the fine-tuning (and the curve's) "
+                                                  "workdirs and files")
     parser.add_argument("--ft_frames", type=int, nargs="*", default=[],
                         help="the curve stage's numbers of fine-tuning frames, e.g. 8 16 32 64")
     parser.add_argument("--ft_val_fraction", type=float, default=0.0,
@@ -209,8 +205,7 @@ def main() -> None:
         figures["pretrain"] = train(pre_cfg, out / "pretrain")
     if "finetune" in stages:
         cfg = ft_cfg.copy_and_resolve_references()
-        cfg.optim.lr = args.ft_lr
-        set_fields(cfg, args.ft_fields)
+        the_recipe(cfg, args)
         if args.ft_beta is not None:
             cfg.loss.beta_mode, cfg.loss.alpha = "fixed", args.ft_beta
         figures["finetune"] = train(cfg, out / f"finetune{args.tag}",
@@ -284,19 +279,19 @@ def frames_curve(args, out: pathlib.Path, ft_cfg) -> dict:
         cfg = ft_cfg.copy_and_resolve_references()
         cfg.data.train = f"rgbd_folder:train[:{n}]"
         ft = cfg.copy_and_resolve_references()
-        ft.optim.lr = args.ft_lr
-        set_fields(ft, args.ft_fields)
-        train(ft, out / f"curve_finetune_n{n}", init_from=os.fspath(out / "pretrain"))
-        train(cfg.copy_and_resolve_references(), out / f"curve_scratch_n{n}")
+        the_recipe(ft, args)
+        train(ft, out / f"curve_finetune{args.tag}_n{n}", init_from=os.fspath(out / "pretrain"))
+        train(cfg.copy_and_resolve_references(), out / f"curve_scratch{args.tag}_n{n}")
         curve["frames"].append(n)
         for key, name in (("finetuned", "finetune"), ("scratch", "scratch")):
-            res = evaluation.read_results(out / f"curve_{name}_n{n}" / evaluation.RESULTS_FILE)
+            res = evaluation.read_results(out / f"curve_{name}{args.tag}_n{n}"
+                                          / evaluation.RESULTS_FILE)
             curve[key].append(_rmse(res))
         print(f"curve: {n} frames: (a) {curve['pretrained_as_is']:.4f}  (b) fine-tuned "
               f"{curve['finetuned'][-1]:.4f}  (c) scratch {curve['scratch'][-1]:.4f}  raw "
               f"{curve['raw_depth']:.4f}  inpainted {curve['inpainted_raw_depth']:.4f}",
               flush=True)
-    (out / "curve.json").write_text(json.dumps(curve, indent=2))
+    (out / f"curve{args.tag}.json").write_text(json.dumps(curve, indent=2))
     fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
     ax.plot(curve["frames"], curve["finetuned"], "o-", label="(b) fine-tuned")
     ax.plot(curve["frames"], curve["scratch"], "s-", label="(c) from scratch")
@@ -312,8 +307,8 @@ def frames_curve(args, out: pathlib.Path, ft_cfg) -> dict:
                  f"{args.ft_sensor} {args.ft_glass}", fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(out / "finetune_frames.png")
-    print(f"curve: {out / 'curve.json'}, {out / 'finetune_frames.png'}")
+    fig.savefig(out / f"finetune_frames{args.tag}.png")
+    print(f"curve: {out / f'curve{args.tag}.json'}, {out / f'finetune_frames{args.tag}.png'}")
     return curve
 
 
@@ -322,16 +317,15 @@ def choices_table(args, out: pathlib.Path, ft_cfg) -> dict:
     from tdcnet_jax import evaluation  # noqa: PLC0415
 
     n = args.choice_frames
-    path = out / f"choices_n{n or 'all'}.json"
+    path = out / f"choices{args.tag}_n{n or 'all'}.json"
     table = json.loads(path.read_text()) if path.is_file() else {}  # earlier variants kept
     for name in args.choices:
         cfg = ft_cfg.copy_and_resolve_references()
         if n:
             cfg.data.train = f"rgbd_folder:train[:{n}]"
-        cfg.optim.lr = args.ft_lr
-        set_fields(cfg, args.ft_fields)
+        the_recipe(cfg, args)
         set_fields(cfg, CHOICES[name])
-        workdir = out / f"choice_{name}_n{n or 'all'}"
+        workdir = out / f"choice_{name}{args.tag}_n{n or 'all'}"
         train(cfg, workdir, init_from=os.fspath(out / "pretrain"))
         res = evaluation.read_results(workdir / evaluation.RESULTS_FILE)
         selection = res[evaluation.META].get("selection") or {}

@@ -33,3 +33,44 @@ def test_one_sensor_writes_only_its_views_identical_to_a_two_sensor_run(tmp_path
 def test_unknown_sensor_is_refused():
     with pytest.raises(ValueError, match="GeneratorConfig.sensors"):
         scenes.GeneratorConfig(sensors=("D455",))
+
+
+def test_prepare_writes_one_sensor_as_an_rgbd_folder_with_its_failure_kind(tmp_path, capsys):
+    import json
+
+    import cv2
+    import numpy as np
+
+    from tdcnet_jax.commands import prepare as prepare_command
+
+    folders = {}
+    for glass in ("holes", "see_through"):
+        folders[glass] = tmp_path / glass
+        argv = ["--dataset", "synthetic", "--rgbd_folder", str(folders[glass]), "--sensors",
+                "l515", "--glass", glass, "--num_scenes", "3", "--seed", "1"]
+        assert prepare_command.main(argv) == 0
+        assert f"frames ({glass}) in {folders[glass]}" in capsys.readouterr().out
+    camera = json.loads((folders["holes"] / "camera.json").read_text())
+    assert (camera["width"], camera["height"]) == (320, 240)
+    frames = sorted(p.relative_to(folders["holes"]) for p in folders["holes"].rglob("*.png"))
+    assert frames and frames == sorted(p.relative_to(folders["see_through"])
+                                       for p in folders["see_through"].rglob("*.png"))
+    for path in (p for p in frames if p.parts[1] == "depth"):
+        def read(glass, kind, path=path):
+            return cv2.imread(str(folders[glass] / path.parts[0] / kind / path.name),
+                              cv2.IMREAD_UNCHANGED)
+        mask = read("holes", "mask") > 0
+        gt = read("holes", "depth_gt")
+        np.testing.assert_array_equal(read("see_through", "depth_gt"), gt)  # one scene
+        holes, through = read("holes", "depth")[mask], read("see_through", "depth")[mask]
+        assert (holes == 0).mean() > 0.3  # a stereo camera loses depth on the glass
+        # a time-of-flight one reads through it: returns (but its own dropouts) behind the glass
+        assert (through > 0).mean() > 0.95 and (through > gt[mask]).mean() > 0.9
+    # bad choices end with one line, before anything is written
+    assert prepare_command.main(["--dataset", "synthetic", "--rgbd_folder",
+                                 str(tmp_path / "x"), "--sensors", "D435,L515"]) == 2
+    assert prepare_command.main(["--dataset", "synthetic", "--rgbd_folder",
+                                 str(folders["holes"]), "--sensors", "l515"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "one sensor" in err[0] and "not empty" in err[1]
+    assert not (tmp_path / "x").exists()

@@ -297,6 +297,33 @@ def generate_scene(raw_dir: str, scene_id: int, split: str, index: int,
     return layouts.write_transcg_scene_metadata(raw_dir, scene_id, split, valid)
 
 
+def write_rgbd_folder(root: str | os.PathLike, sensor: ss.SensorModel, num_scenes: int,
+                      seed: int, glass: str = "holes", render_size=(240, 320),
+                      min_transparent_pixels: int = 150) -> int:
+    """Scenes 0..num_scenes-1 of seed ``seed`` seen by ``sensor`` only, reading ``glass`` over
+    the transparent objects, in the ``rgbd_folder`` layout (one view per scene, named
+    scene<NNNN>/…/0.png, and camera.json; scenes with fewer transparent pixels in view than
+    ``min_transparent_pixels`` are skipped): a set to fine-tune on. Returns the frames written.
+    """
+    ss.check_glass(glass, "glass")
+    gen = GeneratorConfig(num_scenes=max(num_scenes, 2), seed=seed)
+    index = ss.SENSORS.index(sensor)
+    written = 0
+    for i in range(num_scenes):
+        scene, rigs, rngs = scene_plan(gen, "train", i)
+        arrays = view_arrays(scene, rigs[0], sensor, rngs[0][index], render_size, glass)
+        if int((arrays["mask"] > 0).sum()) < min_transparent_pixels:
+            continue
+        layouts.write_rgbd_folder_frame(root, f"scene{i:04d}", "0", rgb=arrays["rgb"],
+                                        depth=arrays["depth"], depth_gt=arrays["depth_gt"],
+                                        mask=arrays["mask"] > 0)
+        written += 1
+    layouts.write_rgbd_folder_camera(root, render_intrinsics(sensor, render_size),
+                                     (render_size[1], render_size[0]), 1.0 / sensor.depth_scale,
+                                     sensor.name)
+    return written
+
+
 def _generate_scene_star(args):
     return generate_scene(*args)
 
