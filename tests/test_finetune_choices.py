@@ -17,7 +17,7 @@ from helpers import TINY_MODEL, initial_variables
 from tdcnet_jax import checkpoints
 from tdcnet_jax.errors import UserError
 from tdcnet_jax.models import abstract_variables, create_model
-from tdcnet_jax.training import finetune, schedules
+from tdcnet_jax.training import finetune, schedules, steps
 
 SCOPES = ("decoder", "final", "fusion", "resnet", "swin")
 
@@ -149,10 +149,18 @@ def test_trainer_continues_beta_trains_the_decoder_only_on_frozen_statistics(
         config.eval_baselines, config.num_eval_pictures, config.num_worst_pictures = "", 0, 0
         return config
 
+    # A training run's step as the trainer saves it, its loss-ratio rule having lowered beta.
     source_config = tiny_config()
-    source_config.loss.ratio_threshold = 1e6  # lowered after two epochs, whatever the losses
-    trainer.train_and_evaluate(source_config, tmp_path / "source")
+    model = create_model(source_config.model)
+    tx, _ = schedules.create_optimizer(source_config.optim, 2)
+    state = steps.train_state_from_variables(
+        model, tx, initial_variables(abstract_variables(model), 3), jax.random.PRNGKey(1))
+    host = {"smooth_sum": 0.0, "smooth_batches": 0, "epochs_done": 2, "finished": False,
+            "scheduler": {"history": [0.9, 0.89], "reduced": True}}
+    with checkpoints.TrainCheckpointManager(tmp_path / "source" / "checkpoints") as manager:
+        manager.save(4, state, trainer.config_to_dict(source_config), {}, host)
     source_dir = checkpoints.resolve(tmp_path / "source")
+    assert source_dir.name == "4"
     assert checkpoints.load_host_state(source_dir)["scheduler"]["reduced"] is True
     _, source_vars, _ = checkpoints.load(source_dir)
     capsys.readouterr()
