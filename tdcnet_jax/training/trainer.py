@@ -20,7 +20,9 @@ evaluated checkpoint (and what ``predict`` or ``evaluate.py`` load from the work
 on validation, step 0 included; a fine-tuning run never ends worse on validation than it started.
 The final line, metrics.jsonl (``selection/*``) and results.json (``meta.selection``) say which
 step won, its validation RMSE, step 0's and the gain. A training split too small for a
-validation slice stops the run before training, in one line saying what to set.
+validation slice stops the run before training, in one line saying what to set. The small-data
+choices of ``config.finetune`` (``training.finetune``: the parts that train, frozen BatchNorm,
+beta continued from the source run) are applied here and printed.
 
 Outputs in ``workdir``: ``checkpoints/<step>/``, ``metrics.jsonl`` (one JSON object per log
 line), TensorBoard event files (``tensorboard/``: the scalars, and every epoch the preview of
