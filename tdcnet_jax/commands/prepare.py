@@ -53,6 +53,9 @@ def _prepare(argv: list[str] | None) -> None:
     args = parser.parse_args(argv)
     # TFDS warns through absl about the folders it creates; errors reach the user as one line.
     logging.getLogger("absl").setLevel(logging.ERROR)
+    for flag, value, low in (("--num_scenes", args.num_scenes, 1), ("--seed", args.seed, 0)):
+        if args.dataset == "synthetic" and value is not None and value < low:
+            raise cli.UsageError(f"{flag} {value}: expected an integer >= {low}")
     if args.rgbd_folder is not None:
         if args.dataset != "synthetic" or args.data_dir is not None:
             parser.error("--rgbd_folder writes --dataset synthetic, without --data_dir")
@@ -67,9 +70,6 @@ def _prepare(argv: list[str] | None) -> None:
                          "whole)")
         from tdcnet_jax.data import synthetic  # noqa: PLC0415 (only this dataset needs it)
 
-        for flag, value, low in (("--num_scenes", args.num_scenes, 1), ("--seed", args.seed, 0)):
-            if value is not None and value < low:
-                raise cli.UsageError(f"{flag} {value}: expected an integer >= {low}")
         kwargs = {k: v for k, v in (("num_scenes", args.num_scenes), ("seed", args.seed),
                                     ("sensors", args.sensors), ("glass", args.glass))
                   if v is not None}
@@ -100,9 +100,6 @@ def _write_rgbd_folder(args) -> None:
     glass = args.glass or "holes"
     if glass not in sensor.GLASS_KINDS:
         raise cli.UsageError(f"--glass {glass!r}: expected one of {sensor.GLASS_KINDS}")
-    for flag, value, low in (("--num_scenes", args.num_scenes, 1), ("--seed", args.seed, 0)):
-        if value is not None and value < low:
-            raise cli.UsageError(f"{flag} {value}: expected an integer >= {low}")
     root = pathlib.Path(args.rgbd_folder)
     cli.check_output_folder(root, "--rgbd_folder")  # a real write, before any rendering
     if root.is_dir() and any(root.iterdir()):
