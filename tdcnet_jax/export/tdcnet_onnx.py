@@ -54,6 +54,8 @@ class _Exporter:
         self.cnn = model.branch_options("cnn")
         self.swin_opts = model.branch_options("swin")
         self.window = int(self.swin_opts["window_size"])
+        self.depth_input = ""  # the graph's depth input, set by network()
+        self._tiles: str | None = None
 
     # ------------------------------------------------------------------ shared layers
     def conv_bn(self, x: str, conv_p: Mapping, bn_p: Mapping, bn_s: Mapping, *, stride: int = 1,
@@ -171,29 +173,47 @@ class _Exporter:
 
     def window_attention(self, x: str, p: Mapping, heads: int, padded: tuple[int, int],
                          shift: int) -> str:
-        """Windows (B * nW, N, C) -> (B * nW, N, C), as swin.WindowAttention."""
+        """Windows (B * nW, N, C) -> (B * nW, N, C), as swin.WindowAttention.
+
+        Written for OpenVINO's fused attention (MatMul, Add, Softmax, MatMul in one kernel,
+        float or INT8): q, k and v are three projections, k's written transposed, so no split
+        sits between them and the attention; a shifted block adds one (B * nW, heads, N, N)
+        bias + mask, tiled from constants that the runtime folds once the batch size is set,
+        rather than a second add on a 5-D reshape, which kept the attention unfused.
+        """
         g, m = self.g, self.window
         n = m * m
         c = int(np.shape(p["proj"]["kernel"])[0])
         hd = c // heads
-        scale = np.ones(3 * c)
-        scale[:c] = hd ** -0.5  # q * head_dim^-0.5, folded into the query weights
-        qkv = g.reshape(self.linear(x, p["qkv"], scale), [-1, n, 3, heads, hd])
-        qkv = g.transpose(qkv, (2, 0, 3, 1, 4))  # (3, B', heads, N, hd)
-        q, k, v = (g.op("Gather", [qkv, g.ints(i, "idx")], axis=0) for i in range(3))
-        logits = g.matmul(q, g.transpose(k, (0, 1, 3, 2)))  # (B', heads, N, N)
+        kernel, bias = _f64(p["qkv"]["kernel"]), _f64(p["qkv"]["bias"])
+
+        def heads_of(i: int, perm: tuple[int, ...], scale: float = 1.0) -> str:
+            part = slice(i * c, (i + 1) * c)
+            dense = {"kernel": kernel[:, part] * scale, "bias": bias[part] * scale}
+            return g.transpose(g.reshape(self.linear(x, dense), [-1, n, heads, hd]), perm)
+
+        q = heads_of(0, (0, 2, 1, 3), hd ** -0.5)  # (B', heads, N, hd), the scale folded in
+        k_t = heads_of(1, (0, 2, 3, 1))  # (B', heads, hd, N)
+        v = heads_of(2, (0, 2, 1, 3))
         table = _f64(p["relative_position_bias_table"])
-        bias = table[relative_position_index(m).reshape(-1)].reshape(n, n, heads)
-        logits = g.add(logits, g.const(bias.transpose(2, 0, 1), "rel_bias"))
+        rel_bias = table[relative_position_index(m).reshape(-1)].reshape(n, n, heads)
+        rel_bias = g.const(rel_bias.transpose(2, 0, 1), "rel_bias")  # (heads, N, N)
         if shift:
-            hp, wp = padded
-            windows = (hp // m) * (wp // m)
-            logits = g.reshape(logits, [-1, windows, heads, n, n])
-            logits = g.add(logits, self._mask(hp, wp, shift))
-            logits = g.reshape(logits, [-1, heads, n, n])
+            per_window = g.add(rel_bias, self._mask(*padded, shift))  # (nW, heads, N, N)
+            rel_bias = g.op("Tile", [per_window, self._batch_tiles()])
+        logits = g.add(g.matmul(q, k_t), rel_bias)  # (B', heads, N, N)
         out = g.matmul(g.softmax(logits, -1), v)  # (B', heads, N, hd)
         out = g.reshape(g.transpose(out, (0, 2, 1, 3)), [-1, n, c])
         return self.linear(out, p["proj"])
+
+    def _batch_tiles(self) -> str:
+        """[B, 1, 1, 1] (int64), B the graph's batch size: Tile's repeats for a per-window
+        constant (nW, ...) -> (B * nW, ...), windows batch-major as in swin_block."""
+        if self._tiles is None:
+            batch = self.g.op("Gather", [self.g.op("Shape", [self.depth_input]),
+                                         self.g.ints([0], "first")], axis=0)
+            self._tiles = self.g.concat([batch, self.g.ints([1, 1, 1], "ones")], 0)
+        return self._tiles
 
     def _mask(self, hp: int, wp: int, shift: int) -> str:
         key = (hp, wp, self.window, shift)
@@ -244,15 +264,15 @@ class _Exporter:
 
     def paired_group_conv(self, a: str, b: str, p: Mapping, hw: tuple[int, int]) -> str:
         """layers.PairedGroupConv: a grouped conv (one group per channel) over the interleave
-        [a_0, b_0, a_1, b_1, ...] with reflection padding."""
+        [a_0, b_0, a_1, b_1, ...] with reflection padding, written as the sum of a depthwise conv
+        of ``a`` and one of ``b``: the same sums, but OpenVINO has fast depthwise kernels (float
+        and INT8) and none for groups of two channels, which ran about ten times slower."""
         g = self.g
         kernel = _f64(p["kernel"])  # (k, k, 2, C)
         k, _, _, c = kernel.shape
-        h, w = hw
-        stacked = g.concat([g.reshape(a, [-1, c, 1, h * w]), g.reshape(b, [-1, c, 1, h * w])], 2)
-        interleaved = g.reshape(stacked, [-1, 2 * c, h, w])
-        weight = kernel.transpose(3, 2, 0, 1)  # (C, 2, k, k)
-        return g.conv(self.reflect_pad(interleaved, k // 2), weight, _f64(p["bias"]), group=c)
+        weight_a, weight_b = (kernel[:, :, i, :].transpose(2, 0, 1)[:, None] for i in (0, 1))
+        conv_a = g.conv(self.reflect_pad(a, k // 2), weight_a, _f64(p["bias"]), group=c)
+        return g.add(conv_a, g.conv(self.reflect_pad(b, k // 2), weight_b, None, group=c))
 
     # ------------------------------------------------------------------ decoder and head
     def decoder(self, pyramid: Sequence[str], p: Mapping, s: Mapping) -> str:
@@ -301,7 +321,8 @@ class _Exporter:
         g, m = self.g, self.m
         h, w = image_size
         rgb = g.transpose(g.input("rgb", ["batch", h, w, 3]), (0, 3, 1, 2))
-        depth = g.reshape(g.input("depth", ["batch", h, w]), [-1, 1, h, w])
+        self.depth_input = g.input("depth", ["batch", h, w])
+        depth = g.reshape(self.depth_input, [-1, 1, h, w])
         ph, pw = (-h) % PAD_MULTIPLE, (-w) % PAD_MULTIPLE
         if ph or pw:
             rgb = g.pad(rgb, [0, 0, 0, 0, 0, 0, ph, pw], mode="edge")
