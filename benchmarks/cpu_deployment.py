@@ -3,29 +3,38 @@ Runtime against the official PyTorch model (fp32, bf16 autocast + channels_last)
 model converted by OpenVINO (``ov.convert_model``, f32 and bf16: a user's best alternative), same
 machine, same run; and, with ``--ckpt``, the accuracy of every path of ours on a test split.
 
-    python benchmarks/cpu_deployment.py [--batch_sizes 1 8] [--official_repo PATH] [--onednn]
+    python benchmarks/cpu_deployment.py [--batch_sizes 1 8] [--rounds 3] [--official_repo PATH]
+        [--onednn]
         [--calibration synthetic_transparent:train --data_dir DIR] [--ckpt runs/synthetic]
 
 Speed: all run the same weights (the official model's random init, converted) at 240x320
-(``--height``, ``--width``). Rows:
+(``--height``, ``--width``). Every path has an ``end-to-end`` row: camera frames in (uint8 RGB
+and uint16 depth at 480x640), the preprocessing of ``DepthCompleter`` (range cut, resizes,
+scaling), the path's forward, and the resize back to 480x640 out; and a ``forward`` row
+(prepared float arrays in, the network's depth out). Paths:
 - ``jax fp32``: the jitted eval forward (``tdcnet_jax.runtime.compiler_options``); with ``--onednn``
   also with XLA's oneDNN convolution fusion (``compiler_options.ONEDNN_CONV_OPTION``).
-- ``openvino fp32`` / ``bf16`` / ``int8``: the exported graph (``tdcnet_jax.export``), INT8 as
+- ``openvino f32`` / ``bf16`` / ``int8``: the exported graph (``tdcnet_jax.export``), INT8 as
   ``export --int8`` quantizes it (``tdcnet_jax.export.quantize``, calibrated on
   ``--calibration_frames`` frames of ``--calibration`` at this size), run by
-  ``tdcnet_jax.export.openvino_runtime``, forward only, and ``end-to-end``: camera frames in
-  (uint8 RGB and uint16 depth at 480x640), the preprocessing of ``DepthCompleter`` (range cut,
-  resizes, scaling), the forward, and the resize back to 480x640 out.
+  ``tdcnet_jax.export.openvino_runtime``.
 - ``onnxruntime fp32``: the same exported graph under ONNX Runtime's CPU provider.
-- ``torch fp32`` / ``torch bf16-autocast+channels_last``: the official model's forward on
-  prepared tensors (eval, no_grad, all CPU threads).
-- ``official openvino fp32`` / ``bf16``: the official torch module converted by OpenVINO, forward.
+- ``official torch fp32`` / ``bf16-autocast+channels_last``: the official model's forward (eval,
+  no_grad, all CPU threads).
+- ``official openvino f32`` / ``bf16``: the official torch module converted by OpenVINO
+  (``ov.convert_model``, converted and compiled per batch size), a user's best alternative.
 
-Prints the median ms per batch after warm-up and each row's ratio to the fastest official row of
-its batch size. Accuracy (``--ckpt``, a trained checkpoint or workdir): each path of ours on the
-checkpoint's test sets at its own image size (INT8 calibrated on ``--calibration_frames`` frames
-of its ``data.train``), masked and whole-frame RMSE (official protocol) and the ratio to JAX
-fp32's. The last line is the JSON line of ``tdcnet_jax.runtime.benchmarking.emit`` (benchmark
+Every row is measured once per round (``--rounds``, each a median of ``--iters`` calls after
+``--warmup``), the rows one after another, so that a slow spell of the machine hits one round of
+every row rather than all of one row's calls. Prints each row's median over the rounds and its
+ratio to the fastest official row of its kind (end-to-end with end-to-end, forward with
+forward): the median over the rounds of that round's fastest official time divided by the
+row's.
+
+Accuracy (``--ckpt``, a trained checkpoint or workdir): each path of ours on the checkpoint's
+test sets at its own image size (INT8 calibrated on ``--calibration_frames`` frames of its
+``data.train``), masked and whole-frame RMSE (official protocol) and the ratio to JAX fp32's.
+The last line is the JSON line of ``tdcnet_jax.runtime.benchmarking.emit`` (benchmark
 ``cpu_deployment``) with the summary.
 """
 
@@ -76,23 +85,25 @@ def end_to_end(runner, rgb_u8, depth_u16, hw, depth_scale=0.001, depth_range=(0.
 
 
 def official_openvino(official, hw, core):
-    """The official torch module converted by OpenVINO (its NCHW rgb input), per batch size."""
+    """The official torch module converted by OpenVINO (its NCHW rgb input), per precision and
+    batch size. Converted at each batch size: the official Swin code turns shapes into Python
+    numbers, which the trace freezes, so a model converted at batch 1 and reshaped to 8 computes
+    a different function (1e-2 of the range off the torch output at 240x320)."""
     import openvino as ov
     import torch
 
-    example = (torch.zeros(1, 3, *hw), torch.zeros(1, *hw))
-    converted = ov.convert_model(official, example_input=example)
     cache: dict = {}
 
     def runner(precision):
         def run(rgb, depth):
             key = (precision, rgb.shape[0])
             if key not in cache:
-                m = converted.clone()
-                m.reshape({m.inputs[0]: [rgb.shape[0], 3, *hw], m.inputs[1]: [rgb.shape[0], *hw]})
-                cache[key] = core.compile_model(m, "CPU", {"INFERENCE_PRECISION_HINT": precision}
-                                                ).create_infer_request()
-            return cache[key].infer([np.ascontiguousarray(rgb.transpose(0, 3, 1, 2)), depth])
+                example = (torch.zeros(rgb.shape[0], 3, *hw), torch.zeros(rgb.shape[0], *hw))
+                cache[key] = core.compile_model(
+                    ov.convert_model(official, example_input=example), "CPU",
+                    {"INFERENCE_PRECISION_HINT": precision}).create_infer_request()
+            out = cache[key].infer([np.ascontiguousarray(rgb.transpose(0, 3, 1, 2)), depth])
+            return out[0][:, 0]  # (B, 1, H, W) -> (B, H, W)
         return run
 
     return runner
@@ -158,6 +169,8 @@ def main():
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--iters", type=int, default=7)
+    p.add_argument("--rounds", type=int, default=3,
+                   help="times every row is measured, one after another; medians printed")
     p.add_argument("--official_repo", default=DEFAULT_OFFICIAL_REPO)
     p.add_argument("--onednn", action="store_true",
                    help="also time the JAX forward with XLA's oneDNN convolution fusion")
@@ -198,8 +211,9 @@ def main():
         data.data_dir = args.data_dir
     calibration = calibration_frames.calibration_inputs(args.calibration, hw, 1.0, data,
                                               args.calibration_frames)
+    # Random weights: the output has no structure, the error no meaning; only speed is read.
     settings = quantize.quantize_int8(path, path.with_name("tdcnet_int8.xml"), calibration,
-                                      max_error=1.0)
+                                      max_error=float("inf"))
     print(f"int8: {len(calibration)} calibration frames of {calibration.source}, error "
           f"{100 * settings['int8_error']:.2f} % of the mean depth", flush=True)
     runners = {prec: OpenVINOModel(path, prec) for prec in ("f32", "bf16")}
@@ -217,73 +231,85 @@ def main():
     if args.skip_jax:
         jax_options = {}
     official_cl = copy.deepcopy(official).to(memory_format=torch.channels_last)
-    rows: dict[str, dict[int, float]] = {}
-    official_rows = ("torch fp32", "torch bf16-autocast+channels_last",
-                     "official openvino fp32", "official openvino bf16")
+    official_paths = ("official torch fp32", "official torch bf16-autocast+channels_last",
+                      "official openvino f32", "official openvino bf16")
 
-    def one_batch(batch: int) -> None:
+    def batch_rows(batch: int) -> dict:
+        """{row: a call of one batch} for batch size ``batch`` (each compiled and checked): per
+        path, an end-to-end row and its forward alone."""
         example = example_batch(batch, *hw)
         rgb, depth = example["rgb"], example["depth"]
-        rgb_j, depth_j = jax.device_put(rgb), jax.device_put(depth)
-        ref = None
+        forwards, ref = {}, None  # path -> (rgb (B, H, W, 3), depth (B, H, W)) -> (B, H, W)
         for name, options in jax_options.items():
             fwd = jax.jit(lambda v, r, d: model.apply(v, r, d), compiler_options=options)
-            compiled = fwd.lower(variables, rgb_j, depth_j).compile()
-            out = compiled(variables, rgb_j, depth_j)
-            ref = np.asarray(out) if ref is None else ref
-            rows.setdefault(name, {})[batch] = median_ms(
-                lambda c=compiled: c(variables, rgb_j, depth_j).block_until_ready(),
-                args.warmup, args.iters)
-        frames = camera_frames(batch)
+            compiled = fwd.lower(variables, jax.device_put(rgb), jax.device_put(depth)).compile()
+            forwards[name] = lambda r, d, c=compiled: np.asarray(c(variables, r, d))
+            ref = forwards[name](rgb, depth) if ref is None else ref
         for prec, runner in runners.items():
-            out = runner(rgb, depth)
+            forwards[f"openvino {prec}"] = runner
+        forwards["onnxruntime fp32"] = ort_model
+
+        def torch_fp32(r, d):
+            with torch.no_grad():
+                return official(torch.from_numpy(r).permute(0, 3, 1, 2),
+                                torch.from_numpy(d))[:, 0].numpy()
+
+        def torch_bf16(r, d):
+            r_cl = torch.from_numpy(r).permute(0, 3, 1, 2).contiguous(
+                memory_format=torch.channels_last)
+            with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+                return official_cl(r_cl, torch.from_numpy(d))[:, 0].float().numpy()
+
+        forwards["official torch fp32"] = torch_fp32
+        forwards["official torch bf16-autocast+channels_last"] = torch_bf16
+        for prec in ("f32", "bf16"):
+            forwards[f"official openvino {prec}"] = official_ov(prec)
+        frames = camera_frames(batch)
+        calls = {}
+        for name, fn in forwards.items():
+            out = fn(rgb, depth)
             if ref is not None:
                 err = float(np.abs(out - ref).max() / (ref.max() - ref.min()))
-                print(f"openvino {prec} batch {batch}: max |ov - jax| / range {err:.2e}")
-            rows.setdefault(f"openvino {prec} forward", {})[batch] = median_ms(
-                lambda r=runner: r(rgb, depth), args.warmup, args.iters)
-            rows.setdefault(f"openvino {prec} end-to-end", {})[batch] = median_ms(
-                lambda r=runner: end_to_end(r, *frames, hw=hw), args.warmup, args.iters)
-        rows.setdefault("onnxruntime fp32 forward", {})[batch] = median_ms(
-            lambda: ort_model(rgb, depth), args.warmup, args.iters)
-        rgb_t = torch.from_numpy(rgb).permute(0, 3, 1, 2).contiguous()
-        depth_t = torch.from_numpy(depth)
-        rgb_cl = rgb_t.contiguous(memory_format=torch.channels_last)
+                print(f"{name} batch {batch}: max |out - jax| / range {err:.2e}", flush=True)
+            calls[f"{name} end-to-end"] = lambda f=fn: end_to_end(f, *frames, hw=hw)
+            calls[f"{name} forward"] = lambda f=fn: f(rgb, depth)
+        return calls
 
-        def torch_fp32():
-            with torch.no_grad():
-                official(rgb_t, depth_t)
+    def official_of(row: str) -> tuple[str, ...]:
+        """The official rows a row is compared with: forward with forward, else end-to-end."""
+        kind = "forward" if row.endswith("forward") else "end-to-end"
+        return tuple(f"{n} {kind}" for n in official_paths)
 
-        def torch_bf16():
-            with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
-                official_cl(rgb_cl, depth_t)
-
-        rows.setdefault("torch fp32", {})[batch] = median_ms(torch_fp32, args.warmup,
-                                                             args.iters)
-        rows.setdefault("torch bf16-autocast+channels_last", {})[batch] = median_ms(
-            torch_bf16, args.warmup, args.iters)
-        for prec, name in (("f32", "official openvino fp32"), ("bf16", "official openvino bf16")):
-            run = official_ov(prec)
-            rows.setdefault(name, {})[batch] = median_ms(lambda r=run: r(rgb, depth),
-                                                         args.warmup, args.iters)
-        for name, by_batch in rows.items():
-            if batch in by_batch:
-                print(f"batch {batch}  {name:36s} {by_batch[batch]:9.1f} ms", flush=True)
-
+    rows: dict[str, dict[int, float]] = {}  # row -> batch -> median over rounds, ms
+    ratios: dict[str, dict[int, float]] = {}  # row -> batch -> median of the rounds' ratios
+    rounds: dict[int, list[dict[str, float]]] = {}
     for batch in args.batch_sizes:
-        one_batch(batch)
+        calls = batch_rows(batch)
+        rounds[batch] = []
+        for r in range(args.rounds):  # every row once per round: a slow spell hits one round
+            ms = {name: median_ms(call, args.warmup, args.iters) for name, call in calls.items()}
+            rounds[batch].append(ms)
+            print(f"batch {batch} round {r + 1}/{args.rounds}: " + ", ".join(
+                f"{name} {ms[name]:.1f}" for name in calls), flush=True)
+        for name in calls:
+            per_round = [ms[name] for ms in rounds[batch]]
+            rows.setdefault(name, {})[batch] = float(np.median(per_round))
+            ratios.setdefault(name, {})[batch] = float(np.median(
+                [min(ms[n] for n in official_of(name)) / ms[name] for ms in rounds[batch]]))
 
-    best = {b: min(rows[name][b] for name in official_rows) for b in args.batch_sizes}
-    best_name = {b: min(official_rows, key=lambda n: rows[n][b]) for b in args.batch_sizes}
-    print("\nms per batch (ratio: the fastest official row of the batch size / row, > 1 is "
-          "faster; fastest official: " + ", ".join(f"b{b} {n}" for b, n in best_name.items())
-          + ")")
+    best_name = {b: min(official_of("end-to-end"), key=lambda n: rows[n][b])
+                 for b in args.batch_sizes}
+    print(f"\nms per batch, medians of {args.rounds} rounds (ratio: the median over the rounds "
+          f"of the round's fastest official row of the same kind, end-to-end or forward, / row; "
+          f"> 1 is faster; fastest official end-to-end: "
+          + ", ".join(f"b{b} {n}" for b, n in best_name.items()) + ")")
     for name, by_batch in rows.items():
-        cells = "  ".join(f"b{b}: {ms:8.1f} ms ({best[b] / ms:4.2f}x)" for b, ms in
+        cells = "  ".join(f"b{b}: {ms:8.1f} ms ({ratios[name][b]:4.2f}x)" for b, ms in
                           by_batch.items())
-        print(f"{name:36s} {cells}")
+        print(f"{name:54s} {cells}")
     summary = {"size": list(hw), "camera": list(CAMERA_HW), "threads": threads,
-               "ms_per_batch": rows, "fastest_official": best_name,
+               "ms_per_batch": rows, "ratio_to_fastest_official": ratios,
+               "fastest_official": best_name, "rounds": rounds,
                "int8_calibration": {"source": calibration.source, "frames": len(calibration),
                                     "error": settings["int8_error"]}}
     if args.ckpt:

@@ -23,6 +23,8 @@ RUNS = {
     "cpu_deployment": [str(HERE / "cpu_deployment.py"), "--batch_sizes", "1", "8", "--iters",
                        "5", "--warmup", "2"],
 }
+# cpu_deployment's row names of before 2026-12-25
+OLD_ROWS = {"jax fp32 forward": "jax fp32", "official torch fp32 forward": "torch fp32"}
 
 
 def last_json_line(text: str, source: str) -> dict:
@@ -56,7 +58,10 @@ def table(train: dict, deploy: dict) -> str:
     t, d = train["figures"], deploy["figures"]["ms_per_batch"]
 
     def ms(row: str, batch: int):
-        return (d.get(row) or {}).get(str(batch))
+        for name in (row, OLD_ROWS.get(row)):  # OLD_ROWS: lines written before the rename
+            if name in d:
+                return d[name].get(str(batch))
+        return None
 
     lines = [
         f"{machine['cpu']}, {machine['cores']} cores, jax {machine['jax']}, {train['date']}; "
@@ -72,9 +77,9 @@ def table(train: dict, deploy: dict) -> str:
     ]
     for batch, label in ((1, "forward, ms per frame at batch 1"),
                          (8, "forward, ms per batch of 8")):
-        lines.append(f"| {label} | {_cell(ms('jax fp32', batch), '{:.0f}')} | "
+        lines.append(f"| {label} | {_cell(ms('jax fp32 forward', batch), '{:.0f}')} | "
                      f"{_cell(ms('openvino f32 forward', batch), '{:.0f}')} | "
-                     f"{_cell(ms('torch fp32', batch), '{:.0f}')} |")
+                     f"{_cell(ms('official torch fp32 forward', batch), '{:.0f}')} |")
     return "\n".join(lines)
 
 
