@@ -74,17 +74,24 @@ def _tiny(drop_path_rate=0.0):
     return model, variables, rgb, depth
 
 
+def _jitted_apply(model, **static):
+    """model.apply under jit (traced at the call, so inside a frozen_batch_norm() context when
+    called in one): the eager apply of even a tiny model takes tens of seconds on a CPU."""
+    return jax.jit(lambda v, r, d, rngs=None: model.apply(v, r, d, rngs=rngs, **static))
+
+
 def test_frozen_batch_norm_normalizes_with_and_keeps_the_running_statistics():
     model, variables, rgb, depth = _tiny()
-    inference = model.apply(variables, rgb, depth, train=False)
+    inference = _jitted_apply(model, train=False)(variables, rgb, depth)
     with finetune.frozen_batch_norm():
-        frozen, updates = model.apply(variables, rgb, depth, train=True,
-                                      mutable=["batch_stats"])
+        frozen, updates = _jitted_apply(model, train=True, mutable=["batch_stats"])(
+            variables, rgb, depth)
     np.testing.assert_allclose(frozen, inference, rtol=1e-6, atol=1e-6)
     for key, value in traverse_util.flatten_dict(variables["batch_stats"]).items():
         np.testing.assert_array_equal(traverse_util.flatten_dict(updates["batch_stats"])[key],
                                       value)
-    updated, moved = model.apply(variables, rgb, depth, train=True, mutable=["batch_stats"])
+    updated, moved = _jitted_apply(model, train=True, mutable=["batch_stats"])(
+        variables, rgb, depth)
     assert float(jnp.abs(updated - inference).max()) > 1e-3
     assert any(not np.array_equal(v, traverse_util.flatten_dict(moved["batch_stats"])[k])
                for k, v in traverse_util.flatten_dict(variables["batch_stats"]).items())
@@ -92,12 +99,10 @@ def test_frozen_batch_norm_normalizes_with_and_keeps_the_running_statistics():
 
 def test_frozen_batch_norm_keeps_drop_path_in_train_mode():
     model, variables, rgb, depth = _tiny(drop_path_rate=0.5)
-    outs = []
-    for seed in (0, 1):
-        with finetune.frozen_batch_norm():
-            out, _ = model.apply(variables, rgb, depth, train=True, mutable=["batch_stats"],
-                                 rngs={"dropout": jax.random.PRNGKey(seed)})
-        outs.append(np.asarray(out))
+    with finetune.frozen_batch_norm():
+        apply = _jitted_apply(model, train=True, mutable=["batch_stats"])
+        outs = [np.asarray(apply(variables, rgb, depth, {"dropout": jax.random.PRNGKey(seed)})[0])
+                for seed in (0, 1)]
     assert np.abs(outs[0] - outs[1]).max() > 1e-4  # the dropout rng still decides
 
 
