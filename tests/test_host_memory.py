@@ -120,7 +120,10 @@ NUMPY_PROBE = textwrap.dedent("""
     from tdcnet_jax.runtime import host_memory
     host_memory.retain_freed_memory()
     import jax, jax.numpy as jnp, numpy as np
-    x = np.linspace(0.0, 1.0, 32 * 2**20, dtype=np.float32)
+    n = 32 * 2**20
+    buffer = np.empty(4 * n + 64, np.uint8)  # x 4 bytes past a 16-aligned start: never 64-aligned
+    x = np.frombuffer(buffer.data, np.float32, count=n, offset=4)
+    x[:] = np.linspace(0.0, 1.0, n, dtype=np.float32)
     f = jax.jit(lambda x: jnp.cumsum(jnp.sin(x))[::4096].sum() + jnp.cos(x).sum())
     scratch = f.lower(x).compile().memory_analysis().temp_size_in_bytes
     faults, values = {}, {}
@@ -142,14 +145,16 @@ NUMPY_PROBE = textwrap.dedent("""
 
 
 def test_numpy_inputs_put_on_the_device_first_reuse_the_scratch_memory():
-    # A numpy input reaches the device asynchronously, so the computation starts on a worker
-    # thread, whose heap maps the scratch space afresh: such a run faults in at least the whole
-    # scratch. Placed and waited for first, it runs on the calling thread and reuses the retained
-    # heap: no run faults in a whole scratch. Which numpy runs start on a worker depends on
-    # timing (on a loaded machine as few as 2 of 10 did, alone all of them): the control asks
-    # for one at least. glibc may still move one block of the retained heap past a small
-    # allocation left in its way, once or twice per process (seen: 128 MiB, a third of this
-    # scratch, in one run of 12, twice in a loaded CI run), never in every run.
+    # A numpy input that XLA must copy (not 64-byte aligned, as the probe's x) reaches the
+    # device asynchronously, so the computation starts on a worker thread, whose heap maps the
+    # scratch space afresh: such a run faults in at least the whole scratch (10 of 10 runs here,
+    # alone and with both cores loaded). Placed and waited for first, it runs on the calling
+    # thread and reuses the retained heap: no run faults in a whole scratch. (An aligned array
+    # is taken without a copy and mostly runs on the calling thread anyway: the control once
+    # failed on an x that np.linspace happened to align.) glibc may still move one block of the
+    # retained heap past a small allocation left in its way, once or twice per process (seen:
+    # 128 MiB, a third of this scratch, in one run of 12, twice in a loaded CI run), never in
+    # every run.
     out = subprocess.run([sys.executable, "-c", NUMPY_PROBE], capture_output=True, text=True,
                          check=True, timeout=300,
                          env=dict(os.environ, TDCNET_RETAIN_HOST_MEMORY="1"))
