@@ -134,7 +134,7 @@ def accuracy(ckpt: str, frames: int) -> dict:
           f"{calibration.source}, error {100 * settings['int8_error']:.2f} % of the mean depth",
           flush=True)
     forward = inference.make_forward_fn(model)
-    runners = {"openvino fp32": OpenVINOModel(f32, "f32"),
+    runners = {"openvino f32": OpenVINOModel(f32, "f32"),
                "openvino bf16": OpenVINOModel(f32, "bf16"),
                "openvino int8": OpenVINOModel(tmp / "model_int8.xml", "int8"),
                "onnxruntime fp32": OnnxRuntimeModel(f32, "f32", ["CPUExecutionProvider"])}

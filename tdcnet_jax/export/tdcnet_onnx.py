@@ -75,11 +75,9 @@ class _Exporter:
         w = _f64(dense_p["kernel"]).T[:, :, None, None]
         return self.g.conv(x, w, _f64(dense_p["bias"]))
 
-    def linear(self, x: str, dense_p: Mapping, scale_out: np.ndarray | None = None) -> str:
+    def linear(self, x: str, dense_p: Mapping) -> str:
         w = _f64(dense_p["kernel"])
         b = _f64(dense_p["bias"]) if "bias" in dense_p else None
-        if scale_out is not None:
-            w, b = w * scale_out, (None if b is None else b * scale_out)
         y = self.g.matmul(x, self.g.const(w, "dense_w"))
         return y if b is None else self.g.add(y, self.g.const(b, "dense_b"))
 
@@ -224,8 +222,8 @@ class _Exporter:
         return self._masks[key]
 
     # ------------------------------------------------------------------ fusion
-    def fusion(self, f_add: Sequence[str], p: Mapping, hw: tuple[int, int]) -> list[str]:
-        """fusion.MultiScaleFusion; hw: the padded input size (scale i is at hw / 2^(i+1))."""
+    def fusion(self, f_add: Sequence[str], p: Mapping) -> list[str]:
+        """fusion.MultiScaleFusion."""
         method = self.m.fusion
         if method == "none":
             return list(f_add)
@@ -235,13 +233,11 @@ class _Exporter:
                 weight = self.g.average_pool_half(self.g.reduce_mean(fused[-1], [1]))
                 fused.append(self.g.mul(f_add[i], weight))
             else:
-                scale = 2 ** (i + 1)
-                fused.append(self.mffm(f_add[i], fused[-1], p[f"MFFM{i}"],
-                                       (hw[0] // scale, hw[1] // scale)))
+                fused.append(self.mffm(f_add[i], fused[-1], p[f"MFFM{i}"]))
         return fused
 
-    def mffm(self, f_add: str, f_prev: str, p: Mapping, hw: tuple[int, int]) -> str:
-        """fusion.MFFM at a scale of spatial size ``hw``."""
+    def mffm(self, f_add: str, f_prev: str, p: Mapping) -> str:
+        """fusion.MFFM."""
         g = self.g
         official = self.m.mffm_variant == "official"
         pooled = g.average_pool_half(f_prev)
@@ -255,14 +251,14 @@ class _Exporter:
         attention = g.add(sa, ca)
         one = g.const(1.0, "one")
         if official:
-            w = g.sigmoid(g.sigmoid(self.paired_group_conv(x, attention, p["pa"], hw)))
+            w = g.sigmoid(g.sigmoid(self.paired_group_conv(x, attention, p["pa"])))
             out = g.add(g.add(x, g.mul(w, pooled)), g.mul(g.sub(one, w), f_add))
             return self.pointwise(out, p["conv"])
-        w = g.sigmoid(self.paired_group_conv(attention, x, p["pa"], hw))
+        w = g.sigmoid(self.paired_group_conv(attention, x, p["pa"]))
         return g.add(self.pointwise(g.mul(w, f_add), p["conv_a"]),
                      self.pointwise(g.mul(g.sub(one, w), pooled), p["conv_b"]))
 
-    def paired_group_conv(self, a: str, b: str, p: Mapping, hw: tuple[int, int]) -> str:
+    def paired_group_conv(self, a: str, b: str, p: Mapping) -> str:
         """layers.PairedGroupConv: a grouped conv (one group per channel) over the interleave
         [a_0, b_0, a_1, b_1, ...] with reflection padding, written as the sum of a depthwise conv
         of ``a`` and one of ``b``: the same sums, but OpenVINO has fast depthwise kernels (float
@@ -332,7 +328,7 @@ class _Exporter:
         f_a = self.branch(m.backbone_a, scope_a, self.branch_input(m.input_a, rgb, depth), hw)
         f_b = self.branch(m.backbone_b, scope_b, self.branch_input(m.input_b, rgb, depth), hw)
         f_add = [g.add(a, b) for a, b in zip(f_a, f_b)]
-        fused = self.fusion(f_add, self.p.get("fusion", {}), hw)
+        fused = self.fusion(f_add, self.p.get("fusion", {}))
         x = self.decoder(fused, self.p["decoder"], self.s["decoder"])
         out = self.head(x, self.p["final"], self.s["final"])  # (B, 1, H + ph, W + pw)
         if ph or pw:
